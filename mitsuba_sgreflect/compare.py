@@ -1,0 +1,333 @@
+"""Side by side against Mitsuba's path tracer: error metrics, cached references, equal-time runs.
+
+Conventions: images are linear HDR float32 numpy arrays (H, W, 3); times are wall-clock seconds
+measured after ``dr.eval`` + ``dr.sync_thread``. The reference is Mitsuba's ``path`` at
+``max_depth=3`` (direct + one bounce); its indirect part is ``path`` md3 − md2 rendered with the
+same seeds (so the two share their camera paths and the difference is non-negative).
+
+FLIP is HDR-FLIP (``flip_evaluator``) on the linear images, with the exposure range that FLIP
+derives from the reference, so that every method in one comparison is judged on the same scale.
+"""
+import hashlib
+import json
+import re
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import drjit as dr
+import flip_evaluator
+import mitsuba as mi
+import numpy as np
+from tqdm import tqdm
+
+from . import image_io
+
+REF_SEED = 1_000_000   # reference passes use seeds REF_SEED, REF_SEED + 1, ...
+EQUAL_TIME_SEED = 2_000_000   # equal-time path render: independent of the reference's samples
+
+
+# --- metrics ---------------------------------------------------------------------------------
+
+def _pair(img, ref):
+    img, ref = np.asarray(img, np.float64), np.asarray(ref, np.float64)
+    if img.shape != ref.shape:
+        raise ValueError(f"image shape {img.shape} differs from reference shape {ref.shape}")
+    return img, ref
+
+
+def relative_mse(img, ref, eps=0.01):
+    """mean((img − ref)² / (ref² + eps)) over all pixels and channels."""
+    img, ref = _pair(img, ref)
+    return float(np.mean((img - ref) ** 2 / (ref ** 2 + eps)))
+
+
+def relative_l1(img, ref):
+    """Σ|img − ref| / Σ|ref| (0 for identical images)."""
+    img, ref = _pair(img, ref)
+    return float(np.abs(img - ref).sum() / np.abs(ref).sum())
+
+
+def energy_ratio(img, ref):
+    """Σimg / Σref (1 when the total energy matches)."""
+    img, ref = _pair(img, ref)
+    return float(img.sum() / ref.sum())
+
+
+def flip_map(img, ref):
+    """Per-pixel HDR-FLIP error (H, W) in [0, 1] of linear ``img`` against linear ``ref``."""
+    img, ref = _pair(img, ref)
+    err, _, _ = flip_evaluator.evaluate(np.maximum(ref, 0).astype(np.float32),
+                                        np.maximum(img, 0).astype(np.float32), "HDR",
+                                        applyMagma=False, computeMeanError=False)
+    return np.asarray(err, np.float32).reshape(ref.shape[:2])
+
+
+def flip(img, ref):
+    """Mean HDR-FLIP error of linear ``img`` against linear ``ref`` (0 = identical)."""
+    return float(np.mean(flip_map(img, ref)))
+
+
+# --- scenes and timed renders ----------------------------------------------------------------
+
+def load_scene(scene_path, params=None):
+    """``mi.load_file`` with XML substitutions ``params`` ({name: value}, e.g. {'resx': 64})."""
+    scene_path = Path(scene_path)
+    if not scene_path.is_file():
+        raise FileNotFoundError(f"scene file not found: {scene_path}")
+    return mi.load_file(str(scene_path), **{k: str(v) for k, v in (params or {}).items()})
+
+
+def film_size(scene):
+    """(width, height) in pixels of the scene's first sensor."""
+    return tuple(int(v) for v in scene.sensors()[0].film().crop_size())
+
+
+@dataclass
+class Render:
+    """One rendered image and what it cost: ``time_s`` (warm unless noted), ``compile_s`` if measured."""
+    image: np.ndarray
+    spp: int
+    time_s: float
+    compile_s: float = None
+    cached: bool = False
+
+
+def timed_render(scene, integrator=None, spp=0, seed=0):
+    """Render and return (image as numpy, seconds); the clock stops after the kernels finished."""
+    t0 = time.perf_counter()
+    img = mi.render(scene, integrator=integrator, spp=spp, seed=seed)
+    dr.eval(img)
+    dr.sync_thread()
+    seconds = time.perf_counter() - t0
+    return image_io.as_rgb(img), seconds
+
+
+def scene_spp(scene):
+    """Samples per pixel of the scene's own sampler."""
+    return int(scene.sensors()[0].sampler().sample_count())
+
+
+# --- cached references -----------------------------------------------------------------------
+
+def referenced_files(scene_path, params=None):
+    """Files the scene XML names by filename (PLY, OBJ, textures, includes) that exist on disk."""
+    scene_path = Path(scene_path)
+    root = ET.parse(scene_path).getroot()
+    subst = {e.get("name"): e.get("value") for e in root.iter("default")}
+    subst.update({k: str(v) for k, v in (params or {}).items()})
+    files = []
+    for e in root.iter():
+        name = e.get("filename") if e.get("filename") is not None else (
+            e.get("value") if e.get("name") == "filename" else None)
+        if name is None:
+            continue
+        name = re.sub(r"\$(\w+)", lambda m: subst.get(m.group(1), m.group(0)), name)
+        path = (scene_path.parent / name).resolve()
+        if path.is_file():
+            files.append(path)
+    return sorted(set(files))
+
+
+def cache_key(scene_path, spp, max_depth, resolution, params=None):
+    """Hex digest over the scene bytes, its referenced files, substitutions, resolution, spp,
+    max_depth, Mitsuba version and variant."""
+    h = hashlib.sha256()
+    h.update(Path(scene_path).read_bytes())
+    for f in referenced_files(scene_path, params):
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    meta = dict(params=sorted((k, str(v)) for k, v in (params or {}).items()),
+                resolution=list(resolution), spp=int(spp), max_depth=int(max_depth),
+                mitsuba=mi.__version__, variant=mi.variant())
+    h.update(json.dumps(meta, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def reference(scene_path, spp, max_depth, cache_dir, params=None, pass_spp=256, progress=True):
+    """Mitsuba ``path`` render at ``max_depth`` and ``spp``, averaged over seeded passes of at most
+    ``pass_spp`` (seeds REF_SEED + i), cached in ``cache_dir`` as EXR + JSON (None: no cache).
+
+    Returns a ``Render`` whose ``time_s`` is the total render time (compilation included), as
+    measured when it was first computed; ``cached`` says whether it came from disk.
+    """
+    scene = load_scene(scene_path, params)
+    resolution = film_size(scene)
+    stem = f"{Path(scene_path).stem}_md{max_depth}_spp{spp}"
+    exr = meta_file = None
+    if cache_dir is not None:
+        key = cache_key(scene_path, spp, max_depth, resolution, params)[:20]
+        exr = Path(cache_dir) / f"{stem}_{key}.exr"
+        meta_file = exr.with_suffix(".json")
+        if exr.is_file() and meta_file.is_file():
+            meta = json.loads(meta_file.read_text())
+            return Render(image_io.read_exr(exr), spp, meta["time_s"], cached=True)
+    integrator = mi.load_dict({"type": "path", "max_depth": int(max_depth)})
+    counts = [pass_spp] * (spp // pass_spp) + ([spp % pass_spp] if spp % pass_spp else [])
+    acc, total = np.zeros((resolution[1], resolution[0], 3), np.float64), 0.0
+    for i, n in enumerate(tqdm(counts, desc=f"reference {stem}", unit="pass", disable=not progress,
+                               leave=False)):
+        img, seconds = timed_render(scene, integrator, spp=n, seed=REF_SEED + i)
+        acc += img * (n / spp)
+        total += seconds
+    result = Render(acc.astype(np.float32), spp, total)
+    if exr is not None:
+        image_io.write_exr(exr, result.image)
+        meta_file.write_text(json.dumps(dict(scene=str(scene_path), spp=spp, max_depth=max_depth,
+                                             resolution=list(resolution), time_s=total,
+                                             params={k: str(v) for k, v in (params or {}).items()},
+                                             mitsuba=mi.__version__, variant=mi.variant()), indent=1))
+    return result
+
+
+# --- the comparison --------------------------------------------------------------------------
+
+def _equal_time_spp(scene, integrator, target_s, probes=(4, 16)):
+    """spp at which ``integrator`` takes ``target_s`` seconds warm, from a linear fit of two
+    warm probe renders (time = a + b·spp)."""
+    times = []
+    for n in probes:
+        timed_render(scene, integrator, spp=n, seed=EQUAL_TIME_SEED)          # compile
+        times.append(timed_render(scene, integrator, spp=n, seed=EQUAL_TIME_SEED)[1])
+    b = max((times[1] - times[0]) / (probes[1] - probes[0]), 1e-9)
+    a = max(times[0] - b * probes[0], 0.0)
+    return max(1, int(round((target_s - a) / b)))
+
+
+@dataclass
+class Comparison:
+    """Result of ``compare``: images (name -> (H, W, 3) linear), renders and metrics per method."""
+    scene: str
+    resolution: tuple
+    own: str = "sgreflect"   # image name of the scene's own integrator
+    images: dict = field(default_factory=dict)
+    rows: list = field(default_factory=list)   # reference, own integrator, equal-time path
+
+    COLUMNS = (("method", "{}"), ("spp", "{:d}"), ("time_s", "{:.3f}"), ("compile_s", "{:.3f}"),
+               ("rel_mse", "{:.3e}"), ("flip", "{:.4f}"), ("ind_rel_l1", "{:.4f}"),
+               ("ind_energy", "{:.4f}"))
+    HEADERS = ("method", "spp", "time [s]", "compile [s]", "rel MSE", "FLIP", "ind. rel L1",
+               "ind. energy")
+
+    def table(self):
+        """The metrics as an aligned text table (``-`` where a value does not apply)."""
+        cells = [list(self.HEADERS)]
+        for row in self.rows:
+            cells.append([fmt.format(row[k]) if row.get(k) is not None else "-"
+                          for k, fmt in self.COLUMNS])
+        widths = [max(len(r[i]) for r in cells) for i in range(len(self.HEADERS))]
+        lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w)
+                           for i, (c, w) in enumerate(zip(r, widths))) for r in cells]
+        lines.insert(1, "-" * len(lines[0]))
+        w, h = self.resolution
+        return f"{self.scene}  ({w}x{h})\n" + "\n".join(lines)
+
+    def save(self, out_dir, exposure=0.0):
+        """Write every image as EXR, ``comparison.png``, ``table.txt`` and ``metrics.json``."""
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for name, img in self.images.items():
+            image_io.write_exr(out_dir / f"{name}.exr", img)
+        (out_dir / "table.txt").write_text(self.table() + "\n")
+        (out_dir / "metrics.json").write_text(json.dumps(
+            dict(scene=self.scene, resolution=list(self.resolution), rows=self.rows), indent=1))
+        comparison_figure(self, out_dir / "comparison.png", exposure)
+        return out_dir
+
+
+def _metrics(img, ref, ind=None, ref_ind=None):
+    m = dict(rel_mse=relative_mse(img, ref), flip=flip(img, ref))
+    if ind is not None:
+        m.update(ind_rel_l1=relative_l1(ind, ref_ind), ind_energy=energy_ratio(ind, ref_ind))
+    return m
+
+
+def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True):
+    """Render ``scene_path`` with its own integrator and with Mitsuba's ``path`` and measure both.
+
+    Steps: the scene's integrator twice (compile, then warm timing) and, when it is sgreflect
+    (has ``properties()``), its indirect part alone (``direct=False``); references ``path``
+    md3 and md2 at ``ref_spp`` (cached, see ``reference``); ``path`` md3 (and md2 with the same
+    seed, for its indirect part) at the spp that matches the warm sgreflect time.
+    ``params`` are XML substitutions. Returns a ``Comparison``.
+    """
+    scene = load_scene(scene_path, params)
+    integ = scene.integrator()
+    if integ is None:
+        raise ValueError(f"{scene_path} has no <integrator>")
+    spp = scene_spp(scene)
+    steps = tqdm(total=5, desc="compare", unit="step", disable=not progress, leave=False)
+
+    _, first_s = timed_render(scene)
+    own, warm_s = timed_render(scene)
+    has_props = hasattr(integ, "properties")
+    own_name = "sgreflect" if has_props else f"scene integrator ({integ.class_name()})"
+    own_ind = None
+    if has_props:
+        ind_integ = mi.load_dict({**integ.properties(), "direct": False})
+        own_ind = timed_render(scene, ind_integ)[0]
+    steps.update()
+
+    ref3 = reference(scene_path, ref_spp, 3, cache_dir, params, progress=progress)
+    steps.update()
+    ref2 = reference(scene_path, ref_spp, 2, cache_dir, params, progress=progress)
+    ref_ind = ref3.image - ref2.image
+    steps.update()
+
+    path3 = mi.load_dict({"type": "path", "max_depth": 3})
+    eq_spp = _equal_time_spp(scene, path3, warm_s)
+    timed_render(scene, path3, spp=eq_spp, seed=EQUAL_TIME_SEED)              # compile this spp
+    eq3, eq_s = timed_render(scene, path3, spp=eq_spp, seed=EQUAL_TIME_SEED)
+    steps.update()
+    eq2, _ = timed_render(scene, mi.load_dict({"type": "path", "max_depth": 2}), spp=eq_spp,
+                          seed=EQUAL_TIME_SEED)
+    eq_ind = eq3 - eq2
+
+    res = Comparison(str(scene_path), film_size(scene), "sgreflect" if has_props else "scene_integrator")
+    res.images = {"reference": ref3.image, "reference_md2": ref2.image,
+                  "reference_indirect": ref_ind, res.own: own,
+                  "path_equal_time": eq3, "path_equal_time_indirect": eq_ind}
+    if own_ind is not None:
+        res.images["sgreflect_indirect"] = own_ind
+    res.rows = [
+        dict(method=f"reference path md3{' (cached)' if ref3.cached else ''}", spp=ref_spp,
+             time_s=ref3.time_s),
+        dict(method=own_name, spp=spp, time_s=warm_s, compile_s=max(first_s - warm_s, 0.0),
+             **_metrics(own, ref3.image, own_ind, ref_ind)),
+        dict(method="path md3, equal time", spp=eq_spp, time_s=eq_s,
+             **_metrics(eq3, ref3.image, eq_ind, ref_ind)),
+    ]
+    steps.update()
+    steps.close()
+    return res
+
+
+def comparison_figure(res, path, exposure=0.0):
+    """PNG: tone-mapped reference, own integrator and equal-time path (top); the reference's
+    indirect part at +2 stops and the HDR-FLIP maps of the two methods, with a colour bar (bottom)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    ref_row, own_row, eq_row = res.rows
+    fig = Figure(figsize=(9.6, 6.6), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(2, 3)
+    top = [("reference", ref_row), (res.own, own_row), ("path_equal_time", eq_row)]
+    for ax, (name, row) in zip(axes[0], top):
+        ax.imshow(image_io.tonemap(res.images[name], exposure), interpolation="nearest")
+        extra = f", FLIP {row['flip']:.3f}" if "flip" in row else ""
+        ax.set_title(f"{row['method']}\n{row['spp']} spp, {row['time_s']:.3f} s{extra}", fontsize=9)
+    axes[1, 0].imshow(image_io.tonemap(res.images["reference_indirect"], exposure + 2),
+                      interpolation="nearest")
+    axes[1, 0].set_title("reference indirect (md3 - md2), +2 stops", fontsize=9)
+    for ax, row, name in ((axes[1, 1], own_row, res.own), (axes[1, 2], eq_row, "path_equal_time")):
+        im = ax.imshow(flip_map(res.images[name], res.images["reference"]), cmap="magma",
+                       vmin=0.0, vmax=1.0, interpolation="nearest")
+        ax.set_title(f"HDR-FLIP error, mean {row['flip']:.3f}", fontsize=9)
+    fig.colorbar(im, ax=list(axes[1, 1:]), shrink=0.9, label="HDR-FLIP (0 = no visible error)")
+    for ax in axes.flat:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle(f"{Path(res.scene).name}  {res.resolution[0]}x{res.resolution[1]}", fontsize=10)
+    fig.savefig(path)

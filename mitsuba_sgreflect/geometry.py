@@ -1,0 +1,182 @@
+"""Reflector geometry: every shape of a Mitsuba scene as world-space triangles (numpy, float64).
+
+Meshes (PLY, OBJ, ``rectangle``, ``cube``, merged meshes) are read as they are; Mitsuba's analytic
+``sphere``, ``disk`` and ``cylinder`` are tessellated finely enough that their facets are far below
+the size the one-bounce model needs (which `subdivide` then enforces). Triangles keep their vertex
+normals so that a subdivided smooth mesh still reflects with interpolated (shading) normals.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+import mitsuba as mi
+
+#: Tessellation of analytic shapes: segments around the axis and rings along it.
+SPHERE_SEGMENTS, SPHERE_RINGS = 48, 24
+DISK_SEGMENTS, DISK_RINGS = 48, 6
+CYLINDER_SEGMENTS, CYLINDER_RINGS = 48, 8
+
+
+@dataclass
+class Triangles:
+    """A batch of world-space triangles.
+
+    vertices: (N, 3, 3) positions; normals: (N, 3, 3) unit vertex normals, oriented to the side of
+    the geometric normal (v1 - v0) x (v2 - v0), which is Mitsuba's outward face normal.
+    """
+    vertices: np.ndarray
+    normals: np.ndarray
+
+    def __len__(self):
+        return len(self.vertices)
+
+    @property
+    def centroids(self):
+        return self.vertices.mean(axis=1)
+
+    @property
+    def face_normals(self):
+        return _normalize(self._cross())
+
+    @property
+    def areas(self):
+        return 0.5 * np.linalg.norm(self._cross(), axis=1)
+
+    @property
+    def shading_normals(self):
+        """Unit normal interpolated at the centroid (the face normal for flat meshes)."""
+        n = _normalize(self.normals.mean(axis=1))
+        flip = np.einsum('ij,ij->i', n, self.face_normals) < 0
+        n[flip] = -n[flip]
+        return n
+
+    @property
+    def max_edge(self):
+        v = self.vertices
+        return np.max(np.stack([np.linalg.norm(v[:, (k + 1) % 3] - v[:, k], axis=1) for k in range(3)]), axis=0)
+
+    def _cross(self):
+        v = self.vertices
+        return np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+
+    def select(self, mask):
+        return Triangles(self.vertices[mask], self.normals[mask])
+
+
+def _normalize(v):
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0, n, 1.0)
+
+
+def shape_triangles(shape):
+    """World-space triangles of one Mitsuba shape; raises ValueError for shapes we cannot read."""
+    if shape.is_mesh():
+        V = np.asarray(shape.vertex_positions_buffer().numpy(), np.float64).reshape(-1, 3)
+        F = np.asarray(shape.faces_buffer().numpy(), np.int64).reshape(-1, 3)
+        tri = V[F]
+        if shape.has_vertex_normals():
+            N = np.asarray(shape.vertex_normals_buffer().numpy(), np.float64).reshape(-1, 3)[F]
+        else:
+            N = None
+        return _with_normals(tri, N)
+    kind = shape.class_name()
+    local = {'Sphere': _unit_sphere, 'Disk': _unit_disk, 'Cylinder': _unit_cylinder}.get(kind)
+    if local is None:
+        raise ValueError(f"shape '{shape.id()}' of type {kind} cannot be turned into triangles "
+                         "(supported: meshes, rectangle, cube, sphere, disk, cylinder)")
+    P, N, F = local()
+    M = np.array(mi.traverse(shape)['to_world'].matrix, np.float64).reshape(4, 4)
+    Pw = P @ M[:3, :3].T + M[:3, 3]
+    Nw = _normalize(N @ np.linalg.inv(M[:3, :3]))
+    return _with_normals(Pw[F], Nw[F])
+
+
+def _with_normals(tri, N):
+    t = Triangles(tri, np.zeros_like(tri))
+    fn = t.face_normals
+    if N is None:
+        N = np.repeat(fn[:, None, :], 3, axis=1)
+    else:
+        N = _normalize(N)
+        # Vertex normals on the other side of the face (or zero) fall back to the face normal.
+        bad = (np.einsum('ikj,ij->ik', N, fn) <= 0) | ~np.isfinite(N).all(axis=2)
+        N = np.where(bad[..., None], fn[:, None, :], N)
+    keep = t.areas > 0          # zero-area triangles reflect nothing
+    return Triangles(tri[keep], N[keep])
+
+
+def _grid(nu, nv, f):
+    """Tessellate a (u, v) in [0,1]^2 parametrisation f -> (points, normals) into triangles."""
+    u, v = np.meshgrid(np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1), indexing='ij')
+    P, N = f(u.ravel(), v.ravel())
+    idx = np.arange((nu + 1) * (nv + 1)).reshape(nu + 1, nv + 1)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    F = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    return P, N, F
+
+
+def _unit_sphere():
+    def f(u, v):
+        phi, theta = 2 * np.pi * u, np.pi * v
+        n = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1)
+        return n, n
+    P, N, F = _grid(SPHERE_SEGMENTS, SPHERE_RINGS, f)
+    return P, N, F[:, [0, 2, 1]]     # outward winding
+
+
+def _unit_disk():
+    def f(u, v):
+        phi, r = 2 * np.pi * u, v
+        p = np.stack([r * np.cos(phi), r * np.sin(phi), 0 * r], -1)
+        return p, np.tile([0.0, 0.0, 1.0], (len(u), 1))
+    return _grid(DISK_SEGMENTS, DISK_RINGS, f)
+
+
+def _unit_cylinder():
+    def f(u, v):
+        phi = 2 * np.pi * u
+        n = np.stack([np.cos(phi), np.sin(phi), 0 * u], -1)
+        return n + np.stack([0 * u, 0 * u, v], -1), n
+    return _grid(CYLINDER_SEGMENTS, CYLINDER_RINGS, f)
+
+
+def subdivide(tris, target_edge):
+    """Split triangles 1 -> 4 at their edge midpoints until each longest edge <= its target.
+
+    target_edge: (N,) per-triangle length in scene units (finite > 0). Vertex normals are
+    interpolated linearly and renormalised. Returns (triangles, index of the source triangle).
+    """
+    src = np.arange(len(tris))
+    V, N, T = tris.vertices, tris.normals, np.asarray(target_edge, np.float64)
+    done_V, done_N, done_src = [], [], []
+    while len(V):
+        cur = Triangles(V, N)
+        split = cur.max_edge > T
+        done_V.append(V[~split]); done_N.append(N[~split]); done_src.append(src[~split])
+        V, N, T, src = V[split], N[split], T[split], src[split]
+        if not len(V):
+            break
+        mV = 0.5 * (V[:, [0, 1, 2]] + V[:, [1, 2, 0]])          # midpoints of edges 01, 12, 20
+        mN = _normalize(0.5 * (N[:, [0, 1, 2]] + N[:, [1, 2, 0]]))
+        def tri(A, B, C):
+            return np.stack([A, B, C], axis=1)
+        parts_V = [tri(V[:, 0], mV[:, 0], mV[:, 2]), tri(mV[:, 0], V[:, 1], mV[:, 1]),
+                   tri(mV[:, 2], mV[:, 1], V[:, 2]), tri(mV[:, 0], mV[:, 1], mV[:, 2])]
+        parts_N = [tri(N[:, 0], mN[:, 0], mN[:, 2]), tri(mN[:, 0], N[:, 1], mN[:, 1]),
+                   tri(mN[:, 2], mN[:, 1], N[:, 2]), tri(mN[:, 0], mN[:, 1], mN[:, 2])]
+        V, N = np.concatenate(parts_V), np.concatenate(parts_N)
+        T, src = np.tile(T, 4), np.tile(src, 4)
+    return Triangles(np.concatenate(done_V), np.concatenate(done_N)), np.concatenate(done_src)
+
+
+def stratified_barycentrics(count):
+    """`count` fixed points spread over a triangle, as (k*k, 3) barycentric weights, k = round(sqrt(count)).
+
+    Cell centres of a k x k grid on the unit square, mapped to the triangle by the area-preserving
+    map (u, v) -> (1 - sqrt(u), v sqrt(u)), so each point stands for an equal share of the area.
+    """
+    k = max(1, int(round(np.sqrt(count))))
+    g = (np.arange(k) + 0.5) / k
+    u, v = np.meshgrid(g, g, indexing='ij')
+    su = np.sqrt(u.ravel())
+    b1, b2 = 1 - su, v.ravel() * su
+    return np.stack([1 - b1 - b2, b1, b2], axis=1)

@@ -1,0 +1,232 @@
+"""The Mitsuba plugin ``sgreflect``: render() runs the pre-render analysis, sample() shades."""
+import logging
+
+import drjit as dr
+import mitsuba as mi
+
+from . import one_bounce, scene_data
+
+log = logging.getLogger("sgreflect")
+
+VISIBILITY_MODES = ("raytrace", "none")
+#: Seed offset of the indirect pass, so that its pixel jitter is independent of the direct pass.
+INDIRECT_SEED_OFFSET = 0x5F3759DF
+LATER_MODES = {"vsm": "light_visibility", "ism": "receiver_visibility"}
+
+# name: (type, default, check, message) -- the order is the docstring's.
+PROPERTIES = {
+    "direct": (bool, True, None, ""),
+    "indirect": (bool, True, None, ""),
+    "hide_emitters": (bool, False, None, ""),
+    "pieces": (int, 3, lambda v: 1 <= v <= 4, "must be 1, 2, 3 or 4"),
+    "cut_error": (float, 0.01, lambda v: v >= 0, "must be >= 0"),
+    "max_cut": (int, 1000, lambda v: v >= 1, "must be >= 1"),
+    "tree_threshold": (int, 200, lambda v: v >= 1, "must be >= 1"),
+    "light_visibility": (str, "raytrace", None, ""),
+    "receiver_visibility": (str, "raytrace", None, ""),
+    "vsm_samples": (int, 16, lambda v: v >= 1, "must be >= 1"),
+    "vsm_resolution": (int, 512, lambda v: v >= 8, "must be >= 8"),
+    "vpl_count": (int, 200, lambda v: v >= 1, "must be >= 1"),
+    "ism_resolution": (int, 64, lambda v: v >= 4, "must be >= 4"),
+    "effects": (str, "auto", None, ""),
+    "area_samples": (int, 16, lambda v: v >= 1, "must be >= 1"),
+    "indirect_spp": (int, 4, lambda v: v >= 0, "must be >= 0 (0: the render's spp)"),
+    "max_triangles": (int, 20000, lambda v: v >= 1, "must be >= 1"),
+}
+
+
+def read_properties(props):
+    """Typed, checked integrator properties from a Mitsuba ``Properties`` (raises ValueError)."""
+    out = {}
+    for name, (typ, default, check, msg) in PROPERTIES.items():
+        value = props.get(name, default) if name in props else default
+        if typ is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if typ is int and isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if not isinstance(value, typ) or (typ is int and isinstance(value, bool)):
+            raise ValueError(f"sgreflect: property '{name}' must be a {typ.__name__}, got {value!r}")
+        if check is not None and not check(value):
+            raise ValueError(f"sgreflect: property '{name}' = {value!r} {msg}")
+        out[name] = value
+    for name in ("light_visibility", "receiver_visibility"):
+        v = out[name]
+        if v in LATER_MODES and LATER_MODES[v] == name:
+            raise ValueError(f"sgreflect: {name}='{v}' is not available yet; use one of {VISIBILITY_MODES}")
+        if v not in VISIBILITY_MODES:
+            raise ValueError(f"sgreflect: unknown {name} '{v}'; use one of {VISIBILITY_MODES}")
+    if out["effects"] != "auto":
+        scene_data.parse_effects(out["effects"])
+    return out
+
+
+def scene_fingerprint(scene):
+    """Hash of every scene parameter; an edit through mi.traverse(...).update() changes it."""
+    params = mi.traverse(scene)
+    items = []
+    for k in params.keys():
+        v = params[k]
+        if dr.is_array_v(v) or hasattr(v, 'matrix'):
+            v = tuple(dr.detail.collect_indices(v))
+        items.append((k, v))
+    return hash(tuple(items))
+
+
+def make_integrator_class():
+    """The integrator class for the current variant (mi.SamplingIntegrator differs per variant)."""
+
+    class SGReflectIntegrator(mi.SamplingIntegrator):
+        r"""
+        SG one-bounce interreflection (``sgreflect``)
+        ----------------------------------------------
+
+        Direct lighting (Mitsuba's own ``direct`` integrator) plus one bounce of indirect light
+        computed analytically with Spherical Gaussians (Xu et al. 2014): every reflector triangle's
+        reflected light is an SG lobe (glossy) or a constant (diffuse) per light sample, multiplied
+        with the receiver's BRDF lobe and integrated in closed form over the triangle's spherical
+        projection. The indirect part is noise-free; it is rendered with ``indirect_spp`` samples
+        per pixel (for anti-aliasing) and added to the direct image.
+
+        .. pluginparameters::
+
+         * - direct
+           - |bool|
+           - Include direct lighting, equal to Mitsuba's ``direct``. (Default: true)
+         * - indirect
+           - |bool|
+           - Include the SG one-bounce indirect light. (Default: true)
+         * - hide_emitters
+           - |bool|
+           - Hide directly visible emitters, as in Mitsuba. (Default: false)
+         * - pieces
+           - |int|
+           - Linear pieces (1-4) of the SG-over-spherical-triangle integral. (Default: 3)
+         * - cut_error
+           - |float|
+           - Relative error at which a cut of the reflector tree stops refining; reserved for the
+             reflector tree (every triangle is evaluated for now). (Default: 0.01)
+         * - max_cut
+           - |int|
+           - Largest cut per receiver, in nodes; reserved for the reflector tree. (Default: 1000)
+         * - tree_threshold
+           - |int|
+           - Meshes with fewer triangles are evaluated triangle by triangle; reserved for the
+             reflector tree. (Default: 200)
+         * - light_visibility
+           - |string|
+           - Light -> reflector visibility: ``raytrace`` (shadow rays from ``vsm_samples``
+             points per triangle) or ``none``. (Default: raytrace)
+         * - receiver_visibility
+           - |string|
+           - Reflector -> receiver visibility: ``raytrace`` (a shadow ray to each reflector
+             triangle's centroid) or ``none``. (Default: raytrace)
+         * - vsm_samples
+           - |int|
+           - Points per reflector triangle at which light visibility is tested. (Default: 16)
+         * - vsm_resolution, vpl_count, ism_resolution
+           - |int|
+           - Shadow-map settings, reserved for the VSM/ISM visibility modes.
+             (Defaults: 512, 200, 64)
+         * - effects
+           - |string|
+           - ``auto`` (the terms the scene's materials and lights call for), ``all``, ``none``, or
+             a comma-separated subset of ``diffuse_diffuse``, ``diffuse_glossy``,
+             ``glossy_diffuse``, ``glossy_glossy`` (reflector_receiver). (Default: auto)
+         * - area_samples
+           - |int|
+           - Samples per area light, each reflected as an SG light. (Default: 16)
+         * - indirect_spp
+           - |int|
+           - Samples per pixel of the indirect pass; 0 uses the render's spp. (Default: 4)
+         * - max_triangles
+           - |int|
+           - Cap on the reflector triangles after subdivision. (Default: 20000)
+        """
+
+        def __init__(self, props):
+            super().__init__(props)
+            self.opts = read_properties(props)
+            self.hide_emitters = self.opts["hide_emitters"]
+            self.direct_integrator = mi.load_dict({"type": "direct", "hide_emitters": self.hide_emitters})
+            self._scene = None
+            self._fingerprint = None
+            self.data = None
+            self._pass = "all"
+            self._in_base_render = False
+            for name in ("cut_error", "max_cut", "tree_threshold", "vsm_resolution", "vpl_count",
+                         "ism_resolution"):
+                if name in props:
+                    log.warning("sgreflect: '%s' has no effect yet (reflector tree / shadow maps are "
+                                "not implemented); every triangle is evaluated exactly", name)
+
+        def properties(self):
+            """The properties as a dict for mi.load_dict, e.g. to build a variant of this integrator."""
+            return {"type": "sgreflect", **self.opts}
+
+        def prepare(self, scene):
+            """Run the pre-render analysis if the scene is new or has changed since the last render."""
+            fp = scene_fingerprint(scene)
+            if scene is self._scene and fp == self._fingerprint:
+                return
+            settings = scene_data.Settings(light_visibility=self.opts["light_visibility"],
+                                           area_samples=self.opts["area_samples"],
+                                           visibility_samples=self.opts["vsm_samples"],
+                                           max_triangles=self.opts["max_triangles"],
+                                           effects=self.opts["effects"])
+            self.data = scene_data.prepare(scene, settings) if self.opts["indirect"] else None
+            self._scene, self._fingerprint = scene, fp
+
+        def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+            if self._in_base_render:
+                # Re-entered: nanobind's trampoline sends the first call of the C++ base method
+                # back to this override; from here it reaches the C++ pipeline.
+                return mi.SamplingIntegrator.render(self, scene, sensor, seed, spp, develop, evaluate)
+            if isinstance(sensor, int):
+                sensor = scene.sensors()[sensor]
+            self.prepare(scene)
+            ind_spp = self.opts["indirect_spp"]
+            spp_eff = spp or sensor.sampler().sample_count()
+            passes = [("all", seed, spp)]
+            if self.opts["direct"] and self.opts["indirect"] and develop and ind_spp not in (0, spp_eff):
+                passes = [("direct", seed, spp), ("indirect", seed + INDIRECT_SEED_OFFSET, ind_spp)]
+            img = None
+            try:
+                self._in_base_render = True
+                for name, s, n in passes:
+                    self._pass = name
+                    out = mi.SamplingIntegrator.render(self, scene, sensor, s, n, develop, evaluate)
+                    if img is None:
+                        img = out
+                        dr.eval(img)    # the film is reused by the next pass: materialise first
+                    else:
+                        img = img + out
+            finally:
+                self._in_base_render = False
+                self._pass = "all"
+            return img
+
+        def sample(self, scene, sampler, ray, medium=None, active=True):
+            do_direct = self.opts["direct"] and self._pass in ("all", "direct")
+            do_indirect = self.opts["indirect"] and self._pass in ("all", "indirect")
+            L = mi.Spectrum(0.0)
+            valid = mi.Bool(active)
+            if do_direct:
+                L, valid, _ = self.direct_integrator.sample(scene, sampler, ray, medium, active)
+            if do_indirect:
+                si = scene.ray_intersect(ray, active)
+                on = mi.Bool(active) & si.is_valid()
+                rec, on = one_bounce.receiver(si, self.data.buffers, on)
+                L += one_bounce.indirect(scene, si, self.data, rec, on, self.opts["pieces"],
+                                         self.opts["receiver_visibility"])
+                if not do_direct:
+                    valid = si.is_valid()
+            return L, valid, []
+
+        def aov_names(self):
+            return []
+
+        def to_string(self):
+            opts = ", ".join(f"{k}={v!r}" for k, v in self.opts.items())
+            return f"SGReflectIntegrator[{opts}]"
+
+    return SGReflectIntegrator

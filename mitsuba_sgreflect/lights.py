@@ -1,0 +1,112 @@
+"""Light arriving at the reflector triangles, from Mitsuba's own emitters (pre-render, once per scene).
+
+Every emitter is asked through ``Emitter.sample_direction`` from each triangle's centroid, so that
+point, spot (with its falloff), directional and area lights all give exactly what Mitsuba's
+direct integrator would see there:
+
+- delta lights (point, spot, directional): one sample, a point light (SG sharpness infinite);
+- area lights: ``area_samples`` stratified samples (a k x k grid of cell centres of Mitsuba's own
+  sampling of the emitter), each treated as an SG light whose solid angle is the sample's share,
+  sharpness 2 pi / (solid angle). With 16 samples a glossy reflector shows a smooth, slightly
+  blurred image of the light rather than 16 separate highlights, at 16 lobes per triangle;
+- environment lights light the scene directly only: their one-bounce light is not simulated
+  (logged by the integrator).
+
+Visibility toward each light sample is the fraction of ``points`` (stratified points on the
+triangle) whose shadow ray reaches the sample (``raytrace``), or 1 (``none``).
+"""
+from dataclasses import dataclass
+
+import numpy as np
+import drjit as dr
+import mitsuba as mi
+
+
+@dataclass
+class IncidentLight:
+    """One row per (triangle, light sample) that delivers light.
+
+    direction: unit vector from the triangle's centroid toward the light sample.
+    irradiance: (rgb) irradiance on a plane facing the sample, W/m^2 (no cosine), already
+        multiplied by the sample's weight 1/K and by its visibility.
+    inv_sharpness: 1/lambda of the sample seen as an SG light; 0 for point and directional lights.
+    """
+    triangle: np.ndarray
+    direction: np.ndarray
+    irradiance: np.ndarray
+    inv_sharpness: np.ndarray
+
+
+def reflecting_emitters(scene):
+    """Emitters whose light can be reflected (everything but environment lights)."""
+    return [e for e in scene.emitters() if not e.is_environment()]
+
+
+def _emitter_samples(emitter, area_samples):
+    """Stratified 2-D sample values for one emitter: one for delta lights, k x k for the rest."""
+    delta = mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaPosition) or \
+        mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection)
+    k = 1 if delta else max(1, int(round(np.sqrt(area_samples))))
+    g = (np.arange(k) + 0.5) / k
+    u, v = np.meshgrid(g, g, indexing='ij')
+    return np.stack([u.ravel(), v.ravel()], axis=1), delta
+
+
+def incident_light(scene, centroids, face_normals, vis_points, area_samples, visibility):
+    """Light at each triangle from every reflecting emitter.
+
+    centroids, face_normals: (N, 3); vis_points: (N, S, 3) points on each triangle used for the
+    shadow rays; visibility: 'raytrace' or 'none'.
+    """
+    N, S = len(centroids), vis_points.shape[1]
+    rows = []
+    for emitter in reflecting_emitters(scene):
+        uv, delta = _emitter_samples(emitter, area_samples)
+        K = len(uv)
+        tri = np.repeat(np.arange(N), K)
+        it = dr.zeros(mi.Interaction3f, N * K)
+        it.p = mi.Point3f(*np.repeat(centroids, K, axis=0).T.astype(np.float32))
+        it.n = mi.Normal3f(*np.repeat(face_normals, K, axis=0).T.astype(np.float32))
+        u = mi.Point2f(*np.tile(uv, (N, 1)).T.astype(np.float32))
+        ds, spec = emitter.sample_direction(it, u)
+        d, target = _rows(ds.d, N * K), _rows(ds.p, N * K)
+        E = _rows(spec, N * K) / K
+        if delta:
+            inv_lambda = np.zeros(N * K)
+        else:
+            pdf = np.broadcast_to(np.asarray(ds.pdf.numpy(), np.float64).reshape(-1), (N * K,))
+            # A sample stands for 1/(K pdf) sr of the light; an SG with that integral has lambda = 2 pi K pdf.
+            inv_lambda = np.where(pdf > 0, 1.0 / (2 * np.pi * K * np.maximum(pdf, 1e-30)), 0.0)
+        if visibility == 'raytrace':
+            vis = _visible_fraction(scene, vis_points, face_normals, target, centroids, K,
+                                    mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection))
+            E = E * vis[:, None]
+        keep = np.isfinite(E).all(axis=1) & (E.max(axis=1) > 0)
+        rows.append(IncidentLight(tri[keep], d[keep], E[keep], inv_lambda[keep]))
+    if not rows:
+        return IncidentLight(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+    return IncidentLight(*(np.concatenate([getattr(r, f) for r in rows])
+                           for f in ('triangle', 'direction', 'irradiance', 'inv_sharpness')))
+
+
+def _rows(v, n):
+    """A Dr.Jit 3-vector (possibly of width 1) as an (n, 3) float64 array."""
+    a = np.asarray(v.numpy(), np.float64).reshape(3, -1).T
+    return np.broadcast_to(a, (n, 3)).copy()
+
+
+def _visible_fraction(scene, vis_points, face_normals, target, centroids, K, directional):
+    """Fraction of each triangle's S points that see the light sample (shadow rays)."""
+    N, S = vis_points.shape[:2]
+    p = np.repeat(vis_points, K, axis=0)                       # (N*K, S, 3)
+    if directional:   # a distant light: the same direction from every point
+        tgt = p + (target - np.repeat(centroids, K, axis=0))[:, None, :]
+    else:
+        tgt = np.repeat(target[:, None, :], S, axis=1)
+    n = np.repeat(np.repeat(face_normals, K, axis=0)[:, None, :], S, axis=1)
+    it = dr.zeros(mi.Interaction3f, N * K * S)
+    it.p = mi.Point3f(*p.reshape(-1, 3).T.astype(np.float32))
+    it.n = mi.Normal3f(*n.reshape(-1, 3).T.astype(np.float32))
+    ray = it.spawn_ray_to(mi.Point3f(*tgt.reshape(-1, 3).T.astype(np.float32)))
+    blocked = np.asarray(scene.ray_test(ray).numpy(), bool).reshape(N * K, S)
+    return 1.0 - blocked.mean(axis=1)

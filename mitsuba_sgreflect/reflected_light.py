@@ -1,0 +1,112 @@
+"""Radiance that each reflector triangle sends out, as a diffuse part and SG lobes (ALGORITHM.md §3.2).
+
+Per triangle T and light sample k, with i the direction toward the light (constant over T, taken at
+the centroid), E_k the irradiance on a plane facing the sample (visibility included) and n the
+shading normal at the centroid (flipped for two-sided materials lit from behind):
+
+- diffuse: L_d(r) = k_d/pi T(n.i) T(n.r) sum_k E_k (n.i), T = Fresnel transmission of plastics;
+- glossy: one lobe per sample, L_s(r) = A exp(lambda_r (r.i_r - 1)) with i_r = reflect(i, n),
+  lambda_w = lambda_D / (4 n.i), lambda_r = lambda_l lambda_w / (lambda_l + lambda_w) for an SG light
+  of sharpness lambda_l (point lights: lambda_r = lambda_w), and
+  A = E_k lambda_l/(lambda_l + lambda_w) k_s mu_D F(n.i) G1(n.i)^2 / (4 n.i).
+
+r points away from the reflector (toward the receiver). Everything here is numpy/Dr.Jit in the
+pre-render step; the receiver-side integral is in ``one_bounce``.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+import drjit as dr
+import mitsuba as mi
+
+from . import sg
+
+COS_EPS = 1e-4
+
+
+@dataclass
+class ReflectedLight:
+    """diffuse: (N, 2, 3) radiance factor of each triangle's front (0) and back (1) side;
+    the plastic transmission T(n.r) toward the receiver is applied at render time.
+    Lobes: one row per (triangle, light sample) with a glossy reflection."""
+    diffuse: np.ndarray
+    lobe_triangle: np.ndarray
+    lobe_side: np.ndarray        # +1: leaves the front side (face normal), -1: the back side
+    lobe_axis: np.ndarray        # (M, 3) unit, away from the reflector
+    lobe_sharpness: np.ndarray   # (M,)
+    lobe_amplitude: np.ndarray   # (M, 3) radiance at the lobe's peak
+
+
+def _f(x):
+    return mi.Float(np.asarray(x, np.float32))
+
+
+def _v(x):
+    return mi.Vector3f(*np.asarray(x, np.float32).T)
+
+
+def _np(x):
+    a = np.asarray(x.numpy(), np.float64)
+    return a.T if a.ndim == 2 else a
+
+
+def transmission(cos_theta, diffuse_eta):
+    """Fresnel transmission 1 - F(cos) through a plastic's coating; 1 where diffuse_eta == 0."""
+    eta = dr.select(diffuse_eta > 0, diffuse_eta, 1.5)
+    F = mi.fresnel(dr.clip(cos_theta, 0.0, 1.0), eta)[0]
+    return dr.select(diffuse_eta > 0, 1.0 - F, 1.0)
+
+
+def reflected_light(face_normals, shading_normals, tri_material, incident, table):
+    """Combine incident light with each triangle's material (table: materials.material_table)."""
+    N = len(face_normals)
+    t = incident.triangle
+    m = tri_material[t]
+    i = incident.direction
+    side_front = np.einsum('ij,ij->i', face_normals[t], i) > 0
+    twosided = table['twosided'][m] > 0
+    lit = side_front | twosided
+    sign = np.where(side_front, 1.0, -1.0)
+    n = shading_normals[t] * sign[:, None]
+    cos_i = np.einsum('ij,ij->i', n, i)
+    lit &= cos_i > 0
+    t, m, i, n, cos_i, sign = t[lit], m[lit], i[lit], n[lit], cos_i[lit], sign[lit]
+    E = incident.irradiance[lit]
+    inv_l = incident.inv_sharpness[lit]
+
+    # Diffuse part, summed per triangle and side.
+    T_i = _np(transmission(_f(cos_i), _f(table['diffuse_eta'][m])))
+    Ld = table['diffuse'][m] / np.pi * (E * (cos_i * T_i)[:, None])
+    diffuse = np.zeros((N, 2, 3))
+    np.add.at(diffuse, (t, (sign < 0).astype(np.int64)), Ld)
+
+    # Glossy lobes.
+    g = table['specular'][m].max(axis=1) > 0
+    t, m, i, n, cos_i, sign, E, inv_l = (a[g] for a in (t, m, i, n, cos_i, sign, E, inv_l))
+    if len(t):
+        amp, axis, lam = _glossy_lobes(i, n, cos_i, E, inv_l, table, m)
+        keep = (amp.max(axis=1) > 0) & np.isfinite(amp).all(axis=1) & np.isfinite(lam)
+    else:
+        amp, axis, lam, keep = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool)
+    return ReflectedLight(diffuse, t[keep], sign[keep], axis[keep], lam[keep], amp[keep])
+
+
+def _glossy_lobes(i, n, cos_i, E, inv_l, table, m):
+    alpha = _f(table['alpha'][m])
+    ggx = mi.Bool(table['ggx'][m] > 0)
+    c = _f(np.maximum(cos_i, COS_EPS))
+    lam_b, mu_b = sg.ndf_sg(alpha, 'beckmann')
+    lam_g, mu_g = sg.ndf_sg(alpha, 'ggx')
+    lam_d, mu_d = dr.select(ggx, lam_g, lam_b), dr.select(ggx, mu_g, mu_b)
+    G1 = dr.select(ggx, sg.smith_g1(c, alpha, 'ggx'), sg.smith_g1(c, alpha, 'beckmann'))
+    F = sg.fresnel_complex(c, mi.Color3f(*table['eta'][m].T.astype(np.float32)),
+                           mi.Color3f(*table['k'][m].T.astype(np.float32)))
+    lam_w = lam_d / (4.0 * c)
+    ratio = lam_w * _f(inv_l)                      # lambda_w / lambda_l (0 for point lights)
+    lam_r = lam_w / (1.0 + ratio)
+    scale = mu_d * G1 * G1 / (4.0 * c) / (1.0 + ratio)
+    amp = _np(mi.Color3f(*E.T.astype(np.float32)) * mi.Color3f(*table['specular'][m].T.astype(np.float32))
+              * F * scale)
+    axis = 2.0 * cos_i[:, None] * n - i
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    return amp, axis, _np(lam_r)

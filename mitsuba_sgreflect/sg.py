@@ -1,0 +1,176 @@
+"""Spherical-Gaussian (SG) algebra on Dr.Jit types (ALGORITHM.md §2).
+
+Convention: G(w; p, lam, mu) = mu * exp(lam * (w.p - 1)) with unit axis ``p``, sharpness ``lam >= 0``
+(1/rad^2; the lobe's per-axis standard deviation is about 1/sqrt(lam) rad) and amplitude ``mu``.
+All directions are unit vectors pointing *away* from the surface point (towards the light, the
+viewer or the reflector). Unless stated otherwise the functions return *unit-amplitude* quantities;
+amplitudes are multiplied (or their logs added) by the caller.
+
+Every function is generic over precision: pass ``mi.Float``/``mi.Vector3f`` or
+``mi.Float64``/``mi.Vector3d`` (or the plain Dr.Jit types) and the result has the same precision.
+There is no data-dependent Python control flow (only ``dr.select``), so everything can be traced
+inside symbolic loops and kernels. ``ndf_sg`` additionally works on numpy arrays and Python floats.
+
+Microfacet ``distribution`` arguments take ``'beckmann'`` or ``'ggx'`` (a Python str, resolved at
+trace time) or a float array of 0/1 "is GGX" flags (e.g. the ``'ggx'`` column of
+``materials.material_table``), which blends the two formulas per lane.
+"""
+import math
+
+import drjit as dr
+
+#: Smallest |cos| used in the warp's 1/(4|cos|) (ALGORITHM.md §2.7).
+WARP_MIN_COS = 1e-4
+#: A product lobe with sharpness below this is treated as constant (its axis is then ``axis1``).
+PRODUCT_MIN_SHARPNESS = 1e-6
+#: |z| below which phi1/expm1 use their Taylor series (degree 12, exact to about 1e-16).
+_SERIES_RADIUS = 0.35
+_SERIES_DEGREE = 13
+
+
+def _ggx_weight(distribution):
+    """1.0 for 'ggx', 0.0 for 'beckmann', or the given 0/1 float array unchanged."""
+    if isinstance(distribution, str):
+        d = distribution.lower()
+        if d not in ("ggx", "beckmann"):
+            raise ValueError(f"unknown microfacet distribution {distribution!r}")
+        return 1.0 if d == "ggx" else 0.0
+    return distribution
+
+
+def _max(x, y):
+    """max(x, y) written with abs() only, so it works on numpy, Python floats and Dr.Jit arrays."""
+    return 0.5 * (x + y + abs(x - y))
+
+
+def phi1(z):
+    """phi1(z) = expm1(z)/z with phi1(0) = 1, accurate for all z (series for |z| < 0.35)."""
+    small = dr.abs(z) < _SERIES_RADIUS
+    zs = dr.select(small, z, 0.0)
+    series = 1.0
+    for k in range(_SERIES_DEGREE, 1, -1):
+        series = 1.0 + zs * (1.0 / k) * series
+    direct = (dr.exp(z) - 1.0) / dr.select(small, 1.0, z)
+    return dr.select(small, series, direct)
+
+
+def expm1_stable(z):
+    """exp(z) - 1 without cancellation near 0 (Dr.Jit 1.5 has no expm1)."""
+    return z * phi1(z)
+
+
+def reflect(d, n):
+    """Mirror ``d`` about ``n``: 2(d.n)n - d (both pointing away from the surface)."""
+    return 2.0 * dr.dot(d, n) * n - d
+
+
+def sg_eval(w, axis, sharpness):
+    """Unit-amplitude SG value exp(-lam * |w - p|^2 / 2) = exp(lam (w.p - 1)), stable form of §2.1."""
+    return dr.exp(-0.5 * sharpness * dr.squared_norm(w - axis))
+
+
+def sg_product(axis1, sharp1, axis2, sharp2):
+    """Product of two unit-amplitude SGs, §2.2: returns ``(axis, sharpness, log_amplitude)``.
+
+    G(w; p1, l1) G(w; p2, l2) = exp(log_amplitude) G(w; p, l), l = |l1 p1 + l2 p2|, p = (l1 p1 + l2 p2)/l,
+    log_amplitude = l - l1 - l2 <= 0, evaluated without cancellation as
+    -2 lmin (1 - cos g) / (1 + r + l/lmax), r = lmin/lmax, 1 - cos g = |p1 - p2|^2 / 2.
+    If l < PRODUCT_MIN_SHARPNESS the product is (numerically) constant and ``axis = axis1``.
+    """
+    v = sharp1 * axis1 + sharp2 * axis2
+    sharp = dr.norm(v)
+    lmin = dr.minimum(sharp1, sharp2)
+    lmax = dr.maximum(sharp1, sharp2)
+    has_max = lmax > 0.0
+    lmax_safe = dr.select(has_max, lmax, 1.0)
+    r = dr.select(has_max, lmin / lmax_safe, 0.0)
+    one_minus_cos = 0.5 * dr.squared_norm(axis1 - axis2)
+    denom = 1.0 + r + dr.select(has_max, sharp / lmax_safe, 1.0)
+    log_amp = -2.0 * lmin * one_minus_cos / denom
+    valid = sharp >= PRODUCT_MIN_SHARPNESS
+    axis = dr.select(valid, v / dr.select(valid, sharp, 1.0), axis1)
+    return axis, sharp, log_amp
+
+
+def sg_sphere_integral(sharpness):
+    """Integral of a unit-amplitude SG over the sphere, §2.3: 4 pi phi1(-2 lam) = 2 pi (1 - e^{-2 lam})/lam.
+
+    Exact 4 pi at lam = 0, tends to 2 pi/lam for large lam. Unit: steradians.
+    """
+    return (4.0 * math.pi) * phi1(-2.0 * sharpness)
+
+
+def sg_inner_product(axis1, sharp1, axis2, sharp2):
+    """Integral over the sphere of G(w; p1, l1) G(w; p2, l2) (unit amplitudes), §2.4, overflow-free."""
+    _, sharp, log_amp = sg_product(axis1, sharp1, axis2, sharp2)
+    return dr.exp(log_amp) * sg_sphere_integral(sharp)
+
+
+def warp_ndf_lobe(direction, normal, ndf_sharpness):
+    """Warp an NDF lobe centred on ``normal`` (half-vector domain) into the light-direction domain, §2.7.
+
+    ``direction`` is the fixed direction of the pair (the view direction o at a receiver, or the light
+    direction at a reflector). Returns ``(axis, sharpness)``: axis = reflect(direction, normal),
+    sharpness = ndf_sharpness / (4 max(|direction.normal|, 1e-4)); the amplitude is unchanged.
+    """
+    cos = dr.dot(direction, normal)
+    axis = 2.0 * cos * normal - direction
+    return axis, ndf_sharpness / (4.0 * dr.maximum(dr.abs(cos), WARP_MIN_COS))
+
+
+def ndf_sg(alpha, distribution):
+    """Single-SG fit of a normalised isotropic NDF D(h) (h-domain, axis = the normal), §2.6.
+
+    Returns ``(sharpness, amplitude)``: amplitude 1/(pi alpha^2) for both; sharpness 2/alpha^2 for
+    Beckmann, and Tokuyoshi-Harada's 2/alpha^2 - 2 (clamped >= 0) for GGX. ``alpha`` is Mitsuba's
+    roughness (alpha > 0). Works on Dr.Jit arrays, numpy arrays and Python floats; ``distribution``
+    may be a numpy 0/1 array here too. Normalisation of the fit, int SG(h) (n.h) dh (exact NDF: 1):
+    Beckmann 0.999/0.995/0.955/0.875/0.694, GGX 1.001/1.005/1.045/1.112/1.110 for alpha =
+    0.05/0.1/0.3/0.5/0.8 (tests/test_sg.py measures these).
+    """
+    inv_a2 = 1.0 / (alpha * alpha)
+    sharpness = _max(2.0 * inv_a2 - 2.0 * _ggx_weight(distribution), 0.0)
+    return sharpness, inv_a2 * (1.0 / math.pi)
+
+
+def smith_g1(cos_theta, alpha, distribution):
+    """Smith shadowing-masking G1 for a direction at cos_theta from the normal, as Mitsuba's
+    ``MicrofacetDistribution.smith_g1`` with the microfacet normal on the same side (isotropic alpha).
+
+    Beckmann: Walter's rational fit in a = 1/(alpha tan theta) (1 for a >= 1.6); GGX:
+    2/(1 + sqrt(1 + alpha^2 tan^2 theta)). Returns 1 at normal incidence and 0 for cos_theta <= 0.
+    """
+    cos2 = dr.square(cos_theta)
+    tan2_alpha2 = dr.square(alpha) * dr.maximum(1.0 - cos2, 0.0) / dr.maximum(cos2, 1e-30)
+    a = dr.rsqrt(dr.maximum(tan2_alpha2, 1e-30))
+    beckmann = dr.select(a >= 1.6, 1.0,
+                         (3.535 * a + 2.181 * a * a) / (1.0 + 2.276 * a + 2.577 * a * a))
+    ggx = 2.0 / (1.0 + dr.sqrt(1.0 + tan2_alpha2))
+    w = _ggx_weight(distribution)
+    result = w * ggx + (1.0 - w) * beckmann
+    result = dr.select(tan2_alpha2 == 0.0, 1.0, result)
+    return dr.select(cos_theta > 0.0, result, 0.0)
+
+
+def fresnel_complex(cos_theta, eta, k):
+    """Unpolarised Fresnel reflectance at an interface with complex relative IOR eta + i k.
+
+    ``cos_theta`` (>= 0, the cosine between the incident direction and the (micro)normal) is a Float;
+    ``eta`` and ``k`` are Color3/Vector3 arrays (or Floats), the result has their shape. The incident
+    side is outside (index 1). k = 0 gives the exact dielectric Fresnel, including total internal
+    reflection for eta < 1; eta = 0, k = 1 gives 1 (Mitsuba's ideal mirror).
+    """
+    c = dr.clip(cos_theta, 0.0, 1.0)
+    c2 = c * c
+    s2 = 1.0 - c2
+    eta2, k2 = dr.square(eta), dr.square(k)
+    t0 = eta2 - k2 - s2
+    a2b2 = dr.sqrt(dr.square(t0) + 4.0 * eta2 * k2)
+    a = dr.sqrt(dr.maximum(0.5 * (a2b2 + t0), 0.0))
+    t1, t2 = a2b2 + c2, 2.0 * a * c
+    den_s = t1 + t2
+    rs = dr.select(den_s > 0.0, (t1 - t2) / dr.select(den_s > 0.0, den_s, 1.0), 1.0)
+    t3, t4 = c2 * a2b2 + s2 * s2, t2 * s2
+    den_p = t3 + t4
+    rp = rs * dr.select(den_p > 0.0, (t3 - t4) / dr.select(den_p > 0.0, den_p, 1.0), 1.0)
+    return 0.5 * (rs + rp)

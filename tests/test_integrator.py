@@ -1,0 +1,115 @@
+"""The sgreflect plugin against Mitsuba's own integrators, and its handling of bad input."""
+import numpy as np
+import pytest
+import mitsuba as mi
+
+from conftest import (T, diffuse, energy_ratio, indirect_reference, plane_and_panel, relative_l1,
+                      render, rough_conductor, sensor)
+
+LIGHTS = {
+    "point": {"type": "point", "position": [0.3, 1.5, 1.2], "intensity": {"type": "rgb", "value": 5.0}},
+    "spot": {"type": "spot", "cutoff_angle": 35, "intensity": {"type": "rgb", "value": 8.0},
+             "to_world": T().look_at(origin=[0.5, 2.0, 1.5], target=[0, 0, -0.3], up=[0, 1, 0])},
+    "directional": {"type": "directional", "direction": [-0.3, -1.0, -0.6],
+                    "irradiance": {"type": "rgb", "value": 1.5}},
+    "area": {"type": "rectangle", "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 4.0}},
+             "to_world": T().translate([0, 1.8, 0.8]).rotate([1, 0, 0], 90).scale(0.3)},
+    "envmap": {"type": "constant", "radiance": {"type": "rgb", "value": 0.5}},
+}
+
+
+@pytest.mark.parametrize("light", list(LIGHTS))
+@pytest.mark.parametrize("hide", [False, True])
+def test_direct_equals_mitsuba_direct(light, hide):
+    scene = mi.load_dict(plane_and_panel(rough_conductor(0.3), light=LIGHTS[light]))
+    ours = render(scene, {"type": "sgreflect", "indirect": False, "hide_emitters": hide}, spp=8)
+    ref = render(scene, {"type": "direct", "hide_emitters": hide}, spp=8)
+    assert np.all(np.isfinite(ours))
+    assert np.abs(ours - ref).max() <= 1e-5 * max(1.0, ref.max())
+
+
+def test_direct_agrees_with_path_depth_2():
+    scene = mi.load_dict(plane_and_panel(rough_conductor(0.3), light=LIGHTS["area"]))
+    ours = render(scene, {"type": "sgreflect", "indirect": False}, spp=256)
+    ref = render(scene, {"type": "path", "max_depth": 2}, spp=256)
+    assert abs(ours.mean() / ref.mean() - 1) < 0.02
+
+
+def test_full_image_is_direct_plus_indirect():
+    scene = mi.load_dict(plane_and_panel(rough_conductor(0.2)))
+    full = render(scene, {"type": "sgreflect", "indirect_spp": 4}, spp=8)   # two passes: 8 + 4 spp
+    d = render(scene, {"type": "sgreflect", "indirect": False}, spp=8)
+    i = render(scene, {"type": "sgreflect", "direct": False, "indirect_spp": 4}, spp=4, seed=0x5F3759DF)
+    assert np.allclose(full, d + i, atol=1e-5)
+
+
+# Indirect light against Mitsuba's path tracer (max_depth 3 minus 2) on small scenes: the
+# bounds are the issue's targets (energy within ~15 %, relative L1 below ~0.35).
+CASES = {
+    "diffuse_panel": (diffuse([0.8, 0.5, 0.3]), None, "rectangle"),
+    "glossy_panel": (rough_conductor(0.2), None, "rectangle"),
+    "ggx_triangle": (rough_conductor(0.15, "ggx"), None, "triangle"),
+    "plastic_panel_area_light": ({"type": "roughplastic", "alpha": 0.2,
+                                  "diffuse_reflectance": {"type": "rgb", "value": [0.2, 0.4, 0.7]}},
+                                 LIGHTS["area"], "rectangle"),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_indirect_matches_path_tracer(case):
+    bsdf, light, panel = CASES[case]
+    scene = mi.load_dict(plane_and_panel(bsdf, light=light, panel=panel, res=24))
+    ours = render(scene, {"type": "sgreflect", "direct": False, "indirect_spp": 4}, spp=4)
+    ref = indirect_reference(scene, spp=1024, passes=2)
+    assert np.all(np.isfinite(ours)) and ours.min() >= 0
+    e, l1 = energy_ratio(ours, ref), relative_l1(ours, ref)
+    print(f"{case}: energy ratio {e:.3f}, relative L1 {l1:.3f}")
+    assert abs(e - 1) < 0.15
+    assert l1 < 0.35
+
+
+def test_registration_follows_variant():
+    assert "sgreflect" in str(mi.load_dict({"type": "sgreflect"}))
+    mi.set_variant("scalar_rgb")
+    try:
+        with pytest.raises(Exception, match="scalar"):
+            mi.load_dict({"type": "sgreflect"})
+    finally:
+        mi.set_variant("llvm_ad_rgb")
+    assert "sgreflect" in str(mi.load_dict({"type": "sgreflect"}))
+
+
+@pytest.mark.parametrize("props, message", [
+    ({"pieces": 7}, "pieces"),
+    ({"light_visibility": "shadowmap"}, "light_visibility"),
+    ({"receiver_visibility": "ism"}, "not available yet"),
+    ({"effects": "diffuse_diffuse,caustics"}, "caustics"),
+    ({"indirect_spp": -1}, "indirect_spp"),
+    ({"cut_error": -0.5}, "cut_error"),
+])
+def test_bad_property_values_are_named(props, message):
+    with pytest.raises(Exception, match=message):
+        mi.load_dict({"type": "sgreflect", **props})
+
+
+def test_scene_without_emitter_or_reflector_is_an_error():
+    no_light = plane_and_panel(diffuse(0.5))
+    del no_light["light"]
+    no_light["env"] = {"type": "constant"}       # lights directly, reflects nothing we simulate
+    with pytest.raises(Exception, match="no light"):
+        render(no_light, {"type": "sgreflect"}, spp=1)
+    black = plane_and_panel(diffuse(0.0), floor=diffuse(0.0))
+    with pytest.raises(Exception, match="reflects"):
+        render(black, {"type": "sgreflect"}, spp=1)
+
+
+def test_scene_change_is_picked_up():
+    scene = mi.load_dict(plane_and_panel(diffuse([0.8, 0.8, 0.8])))
+    integ = mi.load_dict({"type": "sgreflect", "direct": False, "indirect_spp": 1})
+    a = render(scene, integ, spp=1)
+    params = mi.traverse(scene)
+    key = [k for k in params.keys() if k.endswith("reflectance.value")][0]
+    params[key] = mi.Color3f(0.2, 0.2, 0.2)
+    params.update()
+    b = render(scene, integ, spp=1)
+    assert b.sum() < 0.9 * a.sum()
