@@ -183,16 +183,20 @@ def reference(scene_path, spp, max_depth, cache_dir, params=None, pass_spp=256, 
 
 # --- the comparison --------------------------------------------------------------------------
 
-def _equal_time_spp(scene, integrator, target_s, probes=(4, 16)):
-    """spp at which ``integrator`` takes ``target_s`` seconds warm, from a linear fit of two
-    warm probe renders (time = a + b·spp)."""
-    times = []
-    for n in probes:
-        timed_render(scene, integrator, spp=n, seed=EQUAL_TIME_SEED)          # compile
-        times.append(timed_render(scene, integrator, spp=n, seed=EQUAL_TIME_SEED)[1])
-    b = max((times[1] - times[0]) / (probes[1] - probes[0]), 1e-9)
-    a = max(times[0] - b * probes[0], 0.0)
-    return max(1, int(round((target_s - a) / b)))
+def equal_time_render(scene, integrator, target_s, start_spp=16, rounds=4, tol=0.2):
+    """Render with ``integrator`` at the spp whose warm time is ``target_s`` seconds.
+
+    Starts at ``start_spp`` and rescales spp by target/measured (at most 16x a round) until the
+    warm time is within ``tol`` of the target or ``rounds`` are used; each spp is rendered once
+    to compile and once timed. Returns the last timed ``Render``.
+    """
+    spp = start_spp
+    for i in range(rounds):
+        timed_render(scene, integrator, spp=spp, seed=EQUAL_TIME_SEED)   # compile this spp
+        img, seconds = timed_render(scene, integrator, spp=spp, seed=EQUAL_TIME_SEED)
+        if abs(seconds / target_s - 1.0) <= tol or i == rounds - 1:
+            return Render(img, spp, seconds)
+        spp = max(1, int(round(spp * min(target_s / seconds, 16.0))))
 
 
 @dataclass
@@ -276,9 +280,8 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
     steps.update()
 
     path3 = mi.load_dict({"type": "path", "max_depth": 3})
-    eq_spp = _equal_time_spp(scene, path3, warm_s)
-    timed_render(scene, path3, spp=eq_spp, seed=EQUAL_TIME_SEED)              # compile this spp
-    eq3, eq_s = timed_render(scene, path3, spp=eq_spp, seed=EQUAL_TIME_SEED)
+    eq = equal_time_render(scene, path3, warm_s)
+    eq3, eq_spp = eq.image, eq.spp
     steps.update()
     eq2, _ = timed_render(scene, mi.load_dict({"type": "path", "max_depth": 2}), spp=eq_spp,
                           seed=EQUAL_TIME_SEED)
@@ -295,7 +298,7 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
              time_s=ref3.time_s),
         dict(method=own_name, spp=spp, time_s=warm_s, compile_s=max(first_s - warm_s, 0.0),
              **_metrics(own, ref3.image, own_ind, ref_ind)),
-        dict(method="path md3, equal time", spp=eq_spp, time_s=eq_s,
+        dict(method="path md3, equal time", spp=eq_spp, time_s=eq.time_s,
              **_metrics(eq3, ref3.image, eq_ind, ref_ind)),
     ]
     steps.update()

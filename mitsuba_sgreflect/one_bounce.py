@@ -10,7 +10,7 @@ factors are taken there):
   glossy  -> glossy   A H(omega*) mu S_T(p, lambda),  (p, lambda, log mu) = product of the two lobes
 
 with the receiver's glossy lobe p_x = reflect(o, n), lambda_x = lambda_D / (4 n.o), its smooth factor
-H(w) = k_s mu_D F(w.h) G1(n.w) G1(n.o) / (4 n.o), and S_T the SG integral over Omega_T
+H(w) = k_s mu_D c F(w.h) G1(n.w) G1(n.o) / (4 n.o) (c: ``lobe_energy``), and S_T the SG integral over Omega_T
 (``triangle.sg_triangle_integral``, Float64). Reflectors are looped over in symbolic Dr.Jit loops,
 one loop for the diffusely lit triangles and one for the glossy lobes; the terms a scene lacks are
 not traced at all. Directions point away from the surface they belong to.
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
-from . import sg, triangle
+from . import lobe_energy, sg, triangle
 from .reflected_light import transmission
 
 COS_EPS = 1e-4
@@ -79,34 +79,70 @@ def receiver(si, buffers, active):
     lam_b, mu_b = sg.ndf_sg(alpha, 'beckmann')
     lam_g, mu_g = sg.ndf_sg(alpha, 'ggx')
     axis, lam = sg.warp_ndf_lobe(o, n, dr.select(ggx, lam_g, lam_b))
+    amplitude = dr.select(ggx, mu_g, mu_b) * lobe_energy.correction(lobe_energy.RECEIVER, alpha, cos_o, ggx)
     return Receiver(p=si.p, n=n, o=o, cos_o=cos_o, diffuse=g3('diffuse'), specular=g3('specular'),
                     alpha=alpha, ggx=ggx, eta=g3('eta'), k=g3('k'), diffuse_eta=g1('diffuse_eta'),
-                    lobe_axis=axis, lobe_sharpness=lam, lobe_amplitude=dr.select(ggx, mu_g, mu_b)), \
+                    lobe_axis=axis, lobe_sharpness=lam, lobe_amplitude=amplitude), \
         active & (cos_o > 0)
 
 
-def _triangle(buffers, i, active):
+#: A lobe whose value at the triangle's closest direction is below this fraction of its peak
+#: is skipped (its contribution is bounded by CULL x peak x solid angle).
+CULL = 1e-5
+
+
+@dataclass
+class _Reflector:
+    """One reflector triangle as seen from the receivers (world space, Float64 vertices)."""
+    a: list             # vertices minus the receiver position (mi.Vector3d)
+    centroid: mi.Point3f
+    normal: mi.Vector3f
+    w: mi.Vector3f      # omega*: unit direction from the receiver to the centroid
+    cos_radius: mi.Float  # cosine of the angular radius of the triangle seen from the receiver
+    height: mi.Float    # signed distance of the receiver from the triangle's plane
+    off_plane: mi.Bool  # the receiver is clearly off that plane (else it sees no solid angle)
+
+
+def _reflector(buffers, i, x, p, active):
     v = [dr.gather(mi.Point3d, buffers[f'v{k}'], i, active) for k in range(3)]
-    centroid = mi.Point3f((v[0] + v[1] + v[2]) * (1.0 / 3.0))
+    centroid = (v[0] + v[1] + v[2]) * (1.0 / 3.0)
+    a = [vk - x for vk in v]
+    centroid_f = mi.Point3f(centroid)
     normal = dr.gather(mi.Vector3f, buffers['normal'], i, active)
-    return v, centroid, normal
+    d = centroid_f - p
+    dist = dr.norm(d)
+    radius = mi.Float(dr.sqrt(dr.maximum(dr.maximum(dr.squared_norm(v[0] - centroid),
+                                                    dr.squared_norm(v[1] - centroid)),
+                                         dr.squared_norm(v[2] - centroid))))
+    sin_r = dr.minimum(radius / dr.maximum(dist, 1e-30), 1.0)
+    h = -dr.dot(d, normal)
+    return _Reflector(a=a, centroid=centroid_f, normal=normal, w=d / dr.maximum(dist, 1e-30),
+                      cos_radius=dr.safe_sqrt(1.0 - sin_r * sin_r), height=h,
+                      off_plane=dr.abs(h) > 1e-5 * dist)
 
 
-def _off_plane(to_rec, normal):
-    """Signed distance of the receiver from the reflector's plane, and whether it is clearly off it.
+def _may_reach(T, axis, sharpness, log_amplitude=0.0):
+    """False where the lobe is below CULL of its peak over the whole triangle (a cheap bound)."""
+    cos_axis = dr.clip(dr.dot(T.w, axis), -1.0, 1.0)
+    sin_axis = dr.safe_sqrt(1.0 - cos_axis * cos_axis)
+    sin_r = dr.safe_sqrt(1.0 - T.cos_radius * T.cos_radius)
+    # cos(max(0, angle(axis, w) - radius)), without the arc cosines
+    c_up = dr.select(cos_axis >= T.cos_radius, 1.0, cos_axis * T.cos_radius + sin_axis * sin_r)
+    return log_amplitude + sharpness * (c_up - 1.0) > dr.log(CULL)
 
-    A receiver in the plane (on the reflector itself or a coplanar neighbour) sees no solid angle;
-    the margin absorbs the float32 error of the hit point.
-    """
-    h = dr.dot(to_rec, normal)
-    return h, dr.abs(h) > 1e-5 * dr.norm(to_rec)
 
-
-def _visible(scene, si, centroid, visibility, active):
+def _visible(scene, si, T, visibility, active):
     """Reflector -> receiver visibility: a shadow ray toward the triangle's centroid."""
     if visibility == 'none':
-        return mi.Bool(True)
-    return ~scene.ray_test(si.spawn_ray_to(centroid), active)
+        return mi.Bool(active)
+    return active & ~scene.ray_test(si.spawn_ray_to(T.centroid), active)
+
+
+def _sg_integral(T, axis, sharpness, pieces, active):
+    """S_T for the lanes in `active` (Float32 result); a real branch, so whole skipped packets cost nothing."""
+    return dr.if_stmt((mi.Vector3d(axis), mi.Float64(sharpness)), active,
+                      lambda ax, lam: mi.Float(triangle.sg_triangle_integral(*T.a, ax, lam, pieces)),
+                      lambda ax, lam: mi.Float(0.0))
 
 
 def indirect(scene, si, data, rec, active, pieces, visibility):
@@ -114,57 +150,57 @@ def indirect(scene, si, data, rec, active, pieces, visibility):
     b, fx = data.buffers, data.effects
     x = mi.Point3d(rec.p)
     L = mi.Color3f(0.0)
-    lobe_x = (mi.Vector3d(rec.lobe_axis), mi.Float64(rec.lobe_sharpness))
+    has_diffuse = active & dr.any(rec.diffuse > 0)
+    has_glossy = active & dr.any(rec.specular > 0)
 
     if fx['diffuse_diffuse'] or fx['diffuse_glossy']:
         def body(i, acc):
-            v, c, nT = _triangle(b, i, active)
-            a0, a1, a2 = v[0] - x, v[1] - x, v[2] - x
-            to_rec = rec.p - c
-            h, off = _off_plane(to_rec, nT)
-            front = h > 0
-            Ld = dr.select(front, dr.gather(mi.Color3f, b['radiance_front'], i, active),
+            T = _reflector(b, i, x, rec.p, active)
+            Ld = dr.select(T.height > 0, dr.gather(mi.Color3f, b['radiance_front'], i, active),
                            dr.gather(mi.Color3f, b['radiance_back'], i, active))
-            w = dr.normalize(-to_rec)                       # omega*: receiver -> centroid
-            Ld *= transmission(dr.abs(dr.dot(nT, w)), dr.gather(mi.Float, b['tri_diffuse_eta'], i, active))
-            on = active & off & dr.any(Ld > 0)
-            on &= _visible(scene, si, c, visibility, on)
+            Ld *= transmission(dr.abs(dr.dot(T.normal, T.w)), dr.gather(mi.Float, b['tri_diffuse_eta'], i, active))
+            on = active & T.off_plane & dr.any(Ld > 0)
+            dd = on & has_diffuse if fx['diffuse_diffuse'] else mi.Bool(False)
+            dg = on & has_glossy & _may_reach(T, rec.lobe_axis, rec.lobe_sharpness) \
+                if fx['diffuse_glossy'] else mi.Bool(False)
+            seen = _visible(scene, si, T, visibility, dd | dg)
             term = mi.Color3f(0.0)
             if fx['diffuse_diffuse']:
-                gamma = mi.Vector3f(triangle.vector_irradiance(a0, a1, a2))
-                term += rec.diffuse_factor(w) * dr.maximum(dr.dot(rec.n, gamma), 0.0)
+                gamma = mi.Vector3f(triangle.vector_irradiance(*T.a))
+                term += dr.select(seen & dd, rec.diffuse_factor(T.w) * dr.maximum(dr.dot(rec.n, gamma), 0.0), 0.0)
             if fx['diffuse_glossy']:
-                S = mi.Float(triangle.sg_triangle_integral(a0, a1, a2, *lobe_x, pieces))
-                term += rec.glossy_factor(w) * S
-            acc = dr.select(on, acc + Ld * term, acc)
-            return i + 1, acc
+                term += rec.glossy_factor(T.w) * _sg_integral(T, rec.lobe_axis, rec.lobe_sharpness, pieces, seen & dg)
+            return i + 1, acc + Ld * term
         _, L = dr.while_loop((mi.UInt32(0), L), lambda i, acc: active & (i < data.n_triangles), body,
                              labels=('i', 'L'), label='sgreflect_diffuse_reflectors')
 
     if fx['glossy_diffuse'] or fx['glossy_glossy']:
         def body(j, acc):
-            on = mi.Bool(active)
-            t = dr.gather(mi.UInt32, b['lobe_tri'], j, on)
-            v, c, nT = _triangle(b, t, on)
-            a0, a1, a2 = v[0] - x, v[1] - x, v[2] - x
-            to_rec = rec.p - c
-            h, off = _off_plane(to_rec, nT)
-            on &= off & (h * dr.gather(mi.Float, b['lobe_side'], j, on) > 0)
+            t = dr.gather(mi.UInt32, b['lobe_tri'], j, active)
+            T = _reflector(b, t, x, rec.p, active)
+            on = active & T.off_plane & (T.height * dr.gather(mi.Float, b['lobe_side'], j, active) > 0)
             axis = -dr.gather(mi.Vector3f, b['lobe_axis'], j, on)        # as seen from the receiver
             lam = dr.gather(mi.Float, b['lobe_sharpness'], j, on)
             A = dr.gather(mi.Color3f, b['lobe_amplitude'], j, on)
-            w = dr.normalize(-to_rec)
-            on &= _visible(scene, si, c, visibility, on)
+            gd = on & has_diffuse & _may_reach(T, axis, lam) if fx['glossy_diffuse'] else mi.Bool(False)
+            if fx['glossy_glossy']:
+                p, lam_p, log_mu = sg.sg_product(axis, lam, rec.lobe_axis, rec.lobe_sharpness)
+                gg = on & has_glossy & _may_reach(T, p, lam_p, log_mu)
+            else:
+                gg = mi.Bool(False)
+            seen = _visible(scene, si, T, visibility, gd | gg)
             term = mi.Color3f(0.0)
             if fx['glossy_diffuse']:
-                S = mi.Float(triangle.sg_triangle_integral(a0, a1, a2, mi.Vector3d(axis), mi.Float64(lam), pieces))
-                term += rec.diffuse_factor(w) * (dr.maximum(dr.dot(rec.n, w), 0.0) * S)
+                S = _sg_integral(T, axis, lam, pieces, seen & gd)
+                term += rec.diffuse_factor(T.w) * (dr.maximum(dr.dot(rec.n, T.w), 0.0) * S)
             if fx['glossy_glossy']:
-                p, lam_p, log_mu = sg.sg_product(mi.Vector3d(axis), mi.Float64(lam), *lobe_x)
-                S = mi.Float(triangle.sg_triangle_integral(a0, a1, a2, p, lam_p, pieces) * dr.exp(log_mu))
-                term += rec.glossy_factor(w) * S
-            acc = dr.select(on, acc + A * term, acc)
-            return j + 1, acc
+                # the product lobe in Float64: its sharpness and log-amplitude come from
+                # differences of large numbers (ALGORITHM.md §2.2)
+                p, lam_p, log_mu = sg.sg_product(mi.Vector3d(axis), mi.Float64(lam),
+                                                 mi.Vector3d(rec.lobe_axis), mi.Float64(rec.lobe_sharpness))
+                S = _sg_integral(T, p, lam_p, pieces, seen & gg)
+                term += rec.glossy_factor(T.w) * (S * mi.Float(dr.exp(log_mu)))
+            return j + 1, acc + A * term
         _, L = dr.while_loop((mi.UInt32(0), L), lambda j, acc: active & (j < data.n_lobes), body,
                              labels=('j', 'L'), label='sgreflect_glossy_lobes')
     return L

@@ -8,7 +8,8 @@ shading normal at the centroid (flipped for two-sided materials lit from behind)
 - glossy: one lobe per sample, L_s(r) = A exp(lambda_r (r.i_r - 1)) with i_r = reflect(i, n),
   lambda_w = lambda_D / (4 n.i), lambda_r = lambda_l lambda_w / (lambda_l + lambda_w) for an SG light
   of sharpness lambda_l (point lights: lambda_r = lambda_w), and
-  A = E_k lambda_l/(lambda_l + lambda_w) k_s mu_D F(n.i) G1(n.i)^2 / (4 n.i).
+  A = E_k lambda_l/(lambda_l + lambda_w) k_s mu_D F(n.i) G1(n.i)^2 / (4 n.i) c, with c the energy
+  correction of ``lobe_energy``.
 
 r points away from the reflector (toward the receiver). Everything here is numpy/Dr.Jit in the
 pre-render step; the receiver-side integral is in ``one_bounce``.
@@ -19,7 +20,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import sg
+from . import lobe_energy, sg
 
 COS_EPS = 1e-4
 
@@ -104,7 +105,7 @@ def _glossy_lobes(i, n, cos_i, E, inv_l, table, m):
     lam_w = lam_d / (4.0 * c)
     ratio = lam_w * _f(inv_l)                      # lambda_w / lambda_l (0 for point lights)
     lam_r = lam_w / (1.0 + ratio)
-    scale = mu_d * G1 * G1 / (4.0 * c) / (1.0 + ratio)
+    scale = mu_d * G1 * G1 / (4.0 * c) / (1.0 + ratio) * lobe_energy.correction(lobe_energy.REFLECTOR, alpha, c, ggx)
     amp = _np(mi.Color3f(*E.T.astype(np.float32)) * mi.Color3f(*table['specular'][m].T.astype(np.float32))
               * F * scale)
     axis = 2.0 * cos_i[:, None] * n - i

@@ -27,18 +27,23 @@ point to the pole (tan(beta) = tan(s)/sin(theta_min)), which stays well defined 
 lies on the edge's great circle (m = 0); edges touching the pole are skipped.
 
 Measured accuracy of ``sg_triangle_integral`` (relative error where S > 1e-4*Omega, against an
-independent 2-D float64 quadrature over the planar triangle; 1200 random triangles of angular
-radius 0.005-1.2 rad, lambda log-uniform in [0.1, 1e4], lobe axis inside or up to 5 lobe radii
-outside the triangle; see tests/test_triangle.py):
+independent float64 2-D quadrature over the planar triangle, tests/test_triangle.py; 1200 random
+configurations, seed 2, 1021 above the threshold: triangles of angular radius 0.005-1.2 rad at
+distance 1e-2..1e2, tilted up to 57 deg, lambda log-uniform in [0.1, 1e4] plus 2 % lambda = 0,
+lobe axis inside the triangle (half) or 0.1-5 lobe radii outside it):
 
     pieces   median    p90      p99      max
-      1      1.0e-3    5.9 %    16 %     19 %
-      2      2.0e-4    1.1 %    3.2 %    4.5 %
-      3      9.0e-5    0.29 %   0.79 %   1.2 %
-      4      4.7e-5    0.12 %   0.33 %   0.52 %
+      1      2.7e-4    4.8 %    15 %     26 %
+      2      8.8e-5    0.79 %   3.8 %    7.0 %
+      3      4.0e-5    0.25 %   0.85 %   1.5 %      (default)
+      4      2.5e-5    0.10 %   0.33 %   0.61 %
 
-lambda = 0 reproduces the solid angle to ~1e-15; lambda up to 1e6 stays finite and accurate
-(float64 cancellation is the limit there, ~1e-5 relative).
+(seed 3: K = 3 p90 0.25 %, max 1.7 %; K = 4 max 0.60 %).  The largest errors occur where the lobe
+sits just outside the triangle (S ~ 1e-3 Omega).  lambda = 0 gives the solid angle to ~1e-15.
+Float64 round-off is amplified by the cancellation between wedges, roughly lambda*1e-16*Omega^-1
+relative for long thin triangles (sliver 1e-6 wide, lambda = 1e5: ~1e-3); elsewhere <= 1e-6.
+Throughput (llvm_ad_rgb, 2 shared CPU cores, 1e6 lanes, warm): K = 1/2/3/4 -> 4.2/2.8/2.4/1.9
+million integrals per second; the K = 3 kernel is ~7900 IR ops and compiles in ~1.2 s.
 """
 import drjit as dr
 import mitsuba as mi
@@ -224,13 +229,12 @@ def sg_triangle_integral(a, b, c, axis, sharpness, pieces=3):
         B = dr.select(small, Bs, Bc)
         base = dr.exp(e_hi - uk[j])
         c_top = dr.select(anti, ck[j + 1], ck[j])        # upper end of the band in c
+        d_top = dr.select(anti, 1.0 - ck[j + 1], d_max + uk[j] * ilam)   # 1 - c_top, stable
         v_top = dr.select(anti, d, 0.0)                  # drop v at c_top
-        # F(c) = base*(A + B*v), v = v_top - lam*(c - c_top) for sigma=+1, + for sigma=-1
+        # on the band F(c) = ftop - bb*w, w = c_top - c, so Phi_j(c) = ftop*w - bb/2*w^2
         bb = -base * B * lam * sigma                     # dF/dc
         ftop = base * (A + B * v_top)
-        aa = ftop - bb * c_top
-        alpha = aa * c_top + 0.5 * bb * c_top * c_top
-        coef.append((alpha, -aa, -0.5 * bb, base * M0 * ilam))
+        coef.append((ftop, -0.5 * bb, d_top, 1.0 + c_top, base * M0 * ilam))
 
     # ---- wedges ------------------------------------------------------------------------------
     total = mi.Float64(0.0)
@@ -260,20 +264,30 @@ def sg_triangle_integral(a, b, c, axis, sharpness, pieces=3):
             ta = dr.select(odd, _HP - xh, xl)
             tb = dr.select(odd, _HP - xl, xh)
             tb = dr.select(act, tb, ta)
-            tau, J1, J2 = [], [], []
+            # per node: t, K1 = int (1 - g) dt, K2 = int (1 - g^2) dt (antiderivatives in
+            # cancellation-free atan2 forms)
+            tau, K1, K2 = [], [], []
             for k in range(K + 1):
                 t = dr.clip(dr.select(neg, Tm[k], Tp[k]), ta, tb)
                 st, ct = dr.sincos(t)
-                J1.append(-dr.atan2(ct, dr.sqrt(m2 + st * st)))
-                J2.append(t - mM * dr.atan2(Mm * st, m * ct))
+                R = dr.sqrt(m2 + st * st)
+                K1.append(dr.atan2(-m2 * ct, (st + R) * (ct * ct + R * st)))
+                K2.append(mM * dr.atan2(Mm * st, m * ct))
                 tau.append(t)
             # orientation of the band in t: node j is at the larger t iff sigma*gs > 0
             fl = dr.select((sigma * gs) > 0, 1.0, -1.0)
             seg = mi.Float64(0.0)
             for j in range(K):
-                al, be, ga, P = coef[j]
-                band = al * (tau[j] - tau[j + 1]) + be * gs * (J1[j] - J1[j + 1]) \
-                    + ga * (J2[j] - J2[j + 1])
+                ftop, hb, d_top, p_top, P = coef[j]
+                # w = c_top - gs*g = s1*(1 - g) + e0
+                e0 = dr.select(neg, p_top, -d_top)
+                s1 = gs
+                dt_ = tau[j] - tau[j + 1]
+                A1 = K1[j] - K1[j + 1]
+                A2 = 2.0 * A1 - (K2[j] - K2[j + 1])      # int (1 - g)^2
+                Iw = s1 * A1 + e0 * dt_
+                Iw2 = A2 + 2.0 * s1 * e0 * A1 + e0 * e0 * dt_
+                band = ftop * Iw + hb * Iw2
                 t_c0 = dr.select(anti, tau[j], tau[j + 1])           # t of the band's lower c
                 const = dr.select(neg, tb - t_c0, t_c0 - ta)
                 seg += fl * band + P * const

@@ -49,6 +49,7 @@ CASES = {
     "diffuse_panel": (diffuse([0.8, 0.5, 0.3]), None, "rectangle"),
     "glossy_panel": (rough_conductor(0.2), None, "rectangle"),
     "ggx_triangle": (rough_conductor(0.15, "ggx"), None, "triangle"),
+    "rough_ggx_panel_spot": (rough_conductor(0.4, "ggx", "Au"), LIGHTS["spot"], "rectangle"),
     "plastic_panel_area_light": ({"type": "roughplastic", "alpha": 0.2,
                                   "diffuse_reflectance": {"type": "rgb", "value": [0.2, 0.4, 0.7]}},
                                  LIGHTS["area"], "rectangle"),

@@ -1,0 +1,144 @@
+"""Command line: ``sgreflect render | compare | demo`` (also ``python -m mitsuba_sgreflect``).
+
+  sgreflect render SCENE.xml -o out.exr [--spp N] [--variant V] [-D name=value ...]
+  sgreflect compare SCENE.xml [--ref-spp N] [--out DIR] [--cache DIR] [--variant V] [-D ...]
+  sgreflect demo [--quick] [--out DIR] [--cache DIR] [--variant V]
+
+``-D name=value`` are XML substitutions (``<default name=...>``), e.g. ``-D resx=64``. The
+variant is the one importing the package chose (cuda_ad_rgb if it works, else llvm_ad_rgb)
+unless ``--variant`` names another; ``sgreflect`` is registered again for it.
+"""
+import argparse
+import sys
+from pathlib import Path
+
+SCENES = Path(__file__).resolve().parent.parent / "scenes"
+DEMO_SCENE = SCENES / "glossy_ring.xml"
+# (resolution, reference spp): full demo a few minutes on 2 CPU cores, --quick under a minute.
+DEMO_SETTINGS = {False: (128, 4096), True: (64, 1024)}
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def _defines(pairs):
+    out = {}
+    for p in pairs or []:
+        name, sep, value = p.partition("=")
+        if not sep or not name:
+            raise CliError(f"-D expects name=value, got '{p}'")
+        out[name] = value
+    return out
+
+
+def _scene_file(path):
+    path = Path(path)
+    if not path.is_file():
+        raise CliError(f"scene file not found: {path}")
+    return path
+
+
+def _set_variant(variant):
+    """Switch Mitsuba to ``variant`` (None: keep the package's choice) and return mitsuba."""
+    import mitsuba as mi
+    import mitsuba_sgreflect  # noqa: F401  (chooses a JIT variant, registers sgreflect)
+    if variant and variant != mi.variant():
+        if variant not in mi.variants():
+            raise CliError(f"unknown variant '{variant}'; this Mitsuba offers {mi.variants()}")
+        try:
+            mi.set_variant(variant)
+        except Exception as e:  # e.g. cuda_ad_rgb without a GPU
+            raise CliError(f"cannot use variant '{variant}': {e}") from None
+    return mi
+
+
+def cmd_render(args):
+    from . import compare, image_io
+    mi = _set_variant(args.variant)
+    scene = compare.load_scene(_scene_file(args.scene), _defines(args.define))
+    print(f"[sgreflect] rendering {args.scene} ({mi.variant()})")
+    img, seconds = compare.timed_render(scene, spp=args.spp or 0)
+    out = Path(args.output)
+    image_io.write_exr(out, img)
+    image_io.write_png(out.with_suffix(".png"), img, args.exposure)
+    print(f"[sgreflect] {seconds:.3f} s (compilation included); wrote {out} and {out.with_suffix('.png')}")
+
+
+def _run_compare(scene, ref_spp, out, cache, defines, variant, exposure):
+    from . import compare
+    mi = _set_variant(variant)
+    print(f"[sgreflect] comparing {scene} against Mitsuba path ({mi.variant()}, reference "
+          f"{ref_spp} spp, cache {cache})")
+    res = compare.compare(scene, ref_spp=ref_spp, params=defines, cache_dir=cache)
+    print(res.table())
+    res.save(out, exposure)
+    print(f"[sgreflect] wrote {Path(out) / 'comparison.png'}, the EXRs and table.txt into {out}")
+    return res
+
+
+def cmd_compare(args):
+    scene = _scene_file(args.scene)
+    out = args.out or Path("out") / scene.stem
+    _run_compare(scene, args.ref_spp, out, args.cache, _defines(args.define), args.variant,
+                 args.exposure)
+
+
+def cmd_demo(args):
+    res, ref_spp = DEMO_SETTINGS[args.quick]
+    out = args.out or Path("out") / ("demo_quick" if args.quick else "demo")
+    _run_compare(_scene_file(DEMO_SCENE), ref_spp, out, args.cache,
+                 {"resx": res, "resy": res}, args.variant, 0.0)
+
+
+def parser():
+    p = argparse.ArgumentParser(prog="sgreflect", description="Render with the SG one-bounce "
+                                "integrator and compare it with Mitsuba's path tracer.")
+    sub = p.add_subparsers(dest="command", metavar="{render,compare,demo}", required=True)
+
+    def common(q):
+        q.add_argument("--variant", help="Mitsuba variant (default: cuda_ad_rgb if it works, "
+                       "else llvm_ad_rgb)")
+        q.add_argument("--cache", default=".cache/references",
+                       help="folder for cached reference renders (default: %(default)s)")
+        q.add_argument("--out", type=Path, help="output folder (default: out/<scene name>)")
+
+    r = sub.add_parser("render", help="render a scene with its own integrator")
+    r.add_argument("scene")
+    r.add_argument("-o", "--output", required=True, help="output EXR (a PNG is written beside it)")
+    r.add_argument("--spp", type=int, help="samples per pixel (default: the scene's)")
+    r.add_argument("--variant", help="Mitsuba variant (default: cuda_ad_rgb if it works, "
+                   "else llvm_ad_rgb)")
+    r.add_argument("-D", dest="define", action="append", metavar="NAME=VALUE",
+                   help="XML substitution, e.g. -D resx=64 (repeatable)")
+    r.add_argument("--exposure", type=float, default=0.0, help="PNG exposure in stops")
+    r.set_defaults(func=cmd_render)
+
+    c = sub.add_parser("compare", help="side by side with Mitsuba's path tracer (max_depth=3)")
+    c.add_argument("scene")
+    c.add_argument("--ref-spp", type=int, default=1024, help="reference spp (default: %(default)s)")
+    common(c)
+    c.add_argument("-D", dest="define", action="append", metavar="NAME=VALUE",
+                   help="XML substitution, e.g. -D resx=64 (repeatable)")
+    c.add_argument("--exposure", type=float, default=0.0, help="PNG exposure in stops")
+    c.set_defaults(func=cmd_compare)
+
+    d = sub.add_parser("demo", help=f"compare on the shipped scene {DEMO_SCENE.name}")
+    d.add_argument("--quick", action="store_true", help="smaller image and reference (< 1 min)")
+    common(d)
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv=None):
+    """Entry point of the ``sgreflect`` console script; returns the exit status."""
+    args = parser().parse_args(argv)
+    try:
+        args.func(args)
+    except CliError as e:
+        print(f"sgreflect: error: {e}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, ValueError, RuntimeError) as e:
+        print(f"sgreflect: error: {e}", file=sys.stderr)
+        return 1
+    return 0
