@@ -22,9 +22,12 @@ class Triangles:
 
     vertices: (N, 3, 3) positions; normals: (N, 3, 3) unit vertex normals, oriented to the side of
     the geometric normal (v1 - v0) x (v2 - v0), which is Mitsuba's outward face normal.
+    curvature: (N,) largest curvature 1/R of the true surface a facet stands for (0 for meshes,
+    which Mitsuba intersects as they are; > 0 for tessellated analytic shapes).
     """
     vertices: np.ndarray
     normals: np.ndarray
+    curvature: np.ndarray
 
     def __len__(self):
         return len(self.vertices)
@@ -50,6 +53,16 @@ class Triangles:
         return n
 
     @property
+    def bulge(self):
+        """Upper bound of the distance between a facet and the curved surface it stands for.
+
+        Shadow rays start and end this far off the facet, so that the analytic shape Mitsuba
+        intersects does not shadow its own tessellation (the sagitta of a facet of edge e on a
+        sphere of radius R is about e^2 / (6R)).
+        """
+        return self.curvature * self.max_edge ** 2 / 4.0
+
+    @property
     def max_edge(self):
         v = self.vertices
         return np.max(np.stack([np.linalg.norm(v[:, (k + 1) % 3] - v[:, k], axis=1) for k in range(3)]), axis=0)
@@ -59,7 +72,7 @@ class Triangles:
         return np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
 
     def select(self, mask):
-        return Triangles(self.vertices[mask], self.normals[mask])
+        return Triangles(self.vertices[mask], self.normals[mask], self.curvature[mask])
 
 
 def _normalize(v):
@@ -77,7 +90,7 @@ def shape_triangles(shape):
             N = np.asarray(shape.vertex_normals_buffer().numpy(), np.float64).reshape(-1, 3)[F]
         else:
             N = None
-        return _with_normals(tri, N)
+        return _with_normals(tri, N, 0.0)
     kind = shape.class_name()
     local = {'Sphere': _unit_sphere, 'Disk': _unit_disk, 'Cylinder': _unit_cylinder}.get(kind)
     if local is None:
@@ -87,11 +100,15 @@ def shape_triangles(shape):
     M = np.array(mi.traverse(shape)['to_world'].matrix, np.float64).reshape(4, 4)
     Pw = P @ M[:3, :3].T + M[:3, 3]
     Nw = _normalize(N @ np.linalg.inv(M[:3, :3]))
-    return _with_normals(Pw[F], Nw[F])
+    # Smallest radius of curvature of the transformed unit shape: its smallest axis scale (the
+    # curved axes only: x, y for a cylinder; the disk is flat).
+    scales = np.linalg.norm(M[:3, :3], axis=0)
+    curvature = {'Sphere': 1.0 / scales.min(), 'Cylinder': 1.0 / scales[:2].min(), 'Disk': 0.0}[kind]
+    return _with_normals(Pw[F], Nw[F], curvature)
 
 
-def _with_normals(tri, N):
-    t = Triangles(tri, np.zeros_like(tri))
+def _with_normals(tri, N, curvature):
+    t = Triangles(tri, np.zeros_like(tri), np.full(len(tri), float(curvature)))
     fn = t.face_normals
     if N is None:
         N = np.repeat(fn[:, None, :], 3, axis=1)
@@ -101,7 +118,7 @@ def _with_normals(tri, N):
         bad = (np.einsum('ikj,ij->ik', N, fn) <= 0) | ~np.isfinite(N).all(axis=2)
         N = np.where(bad[..., None], fn[:, None, :], N)
     keep = t.areas > 0          # zero-area triangles reflect nothing
-    return Triangles(tri[keep], N[keep])
+    return Triangles(tri[keep], N[keep], t.curvature[keep])
 
 
 def _grid(nu, nv, f):
@@ -149,8 +166,7 @@ def subdivide(tris, target_edge):
     V, N, T = tris.vertices, tris.normals, np.asarray(target_edge, np.float64)
     done_V, done_N, done_src = [], [], []
     while len(V):
-        cur = Triangles(V, N)
-        split = cur.max_edge > T
+        split = Triangles(V, N, np.zeros(len(V))).max_edge > T
         done_V.append(V[~split]); done_N.append(N[~split]); done_src.append(src[~split])
         V, N, T, src = V[split], N[split], T[split], src[split]
         if not len(V):
@@ -165,7 +181,8 @@ def subdivide(tris, target_edge):
                    tri(mN[:, 2], mN[:, 1], N[:, 2]), tri(mN[:, 0], mN[:, 1], mN[:, 2])]
         V, N = np.concatenate(parts_V), np.concatenate(parts_N)
         T, src = np.tile(T, 4), np.tile(src, 4)
-    return Triangles(np.concatenate(done_V), np.concatenate(done_N)), np.concatenate(done_src)
+    src = np.concatenate(done_src)
+    return Triangles(np.concatenate(done_V), np.concatenate(done_N), tris.curvature[src]), src
 
 
 def stratified_barycentrics(count):

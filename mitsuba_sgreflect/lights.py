@@ -52,11 +52,12 @@ def _emitter_samples(emitter, area_samples):
     return np.stack([u.ravel(), v.ravel()], axis=1), delta
 
 
-def incident_light(scene, centroids, face_normals, vis_points, area_samples, visibility):
+def incident_light(scene, centroids, face_normals, vis_points, bulge, area_samples, visibility):
     """Light at each triangle from every reflecting emitter.
 
     centroids, face_normals: (N, 3); vis_points: (N, S, 3) points on each triangle used for the
-    shadow rays; visibility: 'raytrace' or 'none'.
+    shadow rays, which start `bulge` (N,) off the facet toward the light (see Triangles.bulge);
+    visibility: 'raytrace' or 'none'.
     """
     N, S = len(centroids), vis_points.shape[1]
     rows = []
@@ -78,7 +79,7 @@ def incident_light(scene, centroids, face_normals, vis_points, area_samples, vis
             # A sample stands for 1/(K pdf) sr of the light; an SG with that integral has lambda = 2 pi K pdf.
             inv_lambda = np.where(pdf > 0, 1.0 / (2 * np.pi * K * np.maximum(pdf, 1e-30)), 0.0)
         if visibility == 'raytrace':
-            vis = _visible_fraction(scene, vis_points, face_normals, target, centroids, K,
+            vis = _visible_fraction(scene, vis_points, face_normals, bulge, target, centroids, K,
                                     mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection))
             E = E * vis[:, None]
         keep = np.isfinite(E).all(axis=1) & (E.max(axis=1) > 0)
@@ -95,7 +96,7 @@ def _rows(v, n):
     return np.broadcast_to(a, (n, 3)).copy()
 
 
-def _visible_fraction(scene, vis_points, face_normals, target, centroids, K, directional):
+def _visible_fraction(scene, vis_points, face_normals, bulge, target, centroids, K, directional):
     """Fraction of each triangle's S points that see the light sample (shadow rays)."""
     N, S = vis_points.shape[:2]
     p = np.repeat(vis_points, K, axis=0)                       # (N*K, S, 3)
@@ -104,6 +105,8 @@ def _visible_fraction(scene, vis_points, face_normals, target, centroids, K, dir
     else:
         tgt = np.repeat(target[:, None, :], S, axis=1)
     n = np.repeat(np.repeat(face_normals, K, axis=0)[:, None, :], S, axis=1)
+    side = np.sign(np.einsum('nsj,nsj->ns', tgt - p, n))[..., None]
+    p = p + n * side * np.repeat(bulge, K)[:, None, None]
     it = dr.zeros(mi.Interaction3f, N * K * S)
     it.p = mi.Point3f(*p.reshape(-1, 3).T.astype(np.float32))
     it.n = mi.Normal3f(*n.reshape(-1, 3).T.astype(np.float32))

@@ -96,6 +96,7 @@ class _Reflector:
     """One reflector triangle as seen from the receivers (world space, Float64 vertices)."""
     a: list             # vertices minus the receiver position (mi.Vector3d)
     centroid: mi.Point3f
+    target: mi.Point3f  # where shadow rays toward the triangle end (off a tessellated curved surface)
     normal: mi.Vector3f
     w: mi.Vector3f      # omega*: unit direction from the receiver to the centroid
     cos_radius: mi.Float  # cosine of the angular radius of the triangle seen from the receiver
@@ -116,7 +117,8 @@ def _reflector(buffers, i, x, p, active):
                                          dr.squared_norm(v[2] - centroid))))
     sin_r = dr.minimum(radius / dr.maximum(dist, 1e-30), 1.0)
     h = -dr.dot(d, normal)
-    return _Reflector(a=a, centroid=centroid_f, normal=normal, w=d / dr.maximum(dist, 1e-30),
+    target = centroid_f + normal * (dr.sign(h) * dr.gather(mi.Float, buffers['bulge'], i, active))
+    return _Reflector(a=a, centroid=centroid_f, target=target, normal=normal, w=d / dr.maximum(dist, 1e-30),
                       cos_radius=dr.safe_sqrt(1.0 - sin_r * sin_r), height=h,
                       off_plane=dr.abs(h) > 1e-5 * dist)
 
@@ -135,7 +137,7 @@ def _visible(scene, si, T, visibility, active):
     """Reflector -> receiver visibility: a shadow ray toward the triangle's centroid."""
     if visibility == 'none':
         return mi.Bool(active)
-    return active & ~scene.ray_test(si.spawn_ray_to(T.centroid), active)
+    return active & ~scene.ray_test(si.spawn_ray_to(T.target), active)
 
 
 def _sg_integral(T, axis, sharpness, pieces, active):

@@ -102,8 +102,8 @@ def prepare(scene, settings: Settings) -> SceneData:
     if not parts:
         raise ValueError("sgreflect: the scene has no surface that reflects light (every shape is "
                          "black or cannot be tessellated); nothing to reflect")
-    tris = geometry.Triangles(np.concatenate([p.vertices for p in parts]),
-                              np.concatenate([p.normals for p in parts]))
+    tris = geometry.Triangles(*(np.concatenate([getattr(p, f) for p in parts])
+                                for f in ('vertices', 'normals', 'curvature')))
     tri_mat = np.concatenate(tri_mat)
     n_input = len(tris)
 
@@ -116,7 +116,7 @@ def prepare(scene, settings: Settings) -> SceneData:
     vis_points = np.einsum('sk,nkj->nsj', bary, tris.vertices)
     # Pull the shadow-ray origins a hair inside the triangle so that they never sit on an edge.
     vis_points = 0.999 * vis_points + 0.001 * cen[:, None, :]
-    incident = lights.incident_light(scene, cen, fn, vis_points, settings.area_samples,
+    incident = lights.incident_light(scene, cen, fn, vis_points, tris.bulge, settings.area_samples,
                                      settings.light_visibility)
     refl = reflected_light.reflected_light(fn, sn, tri_mat, incident, table)
 
@@ -144,6 +144,7 @@ def prepare(scene, settings: Settings) -> SceneData:
     for k in range(3):
         b[f'v{k}'] = mi.Float64(V[:, k].ravel())
     b['normal'] = mi.Float(fn[order].ravel().astype(np.float32))
+    b['bulge'] = mi.Float(tris.bulge[order].astype(np.float32))
     b['radiance_front'] = mi.Float(refl.diffuse[order, 0].ravel().astype(np.float32))
     b['radiance_back'] = mi.Float(refl.diffuse[order, 1].ravel().astype(np.float32))
     b['tri_diffuse_eta'] = mi.Float(table['diffuse_eta'][tri_mat[order]].astype(np.float32))

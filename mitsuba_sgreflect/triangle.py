@@ -40,8 +40,10 @@ lobe axis inside the triangle (half) or 0.1-5 lobe radii outside it):
 
 (seed 3: K = 3 p90 0.25 %, max 1.7 %; K = 4 max 0.60 %).  The largest errors occur where the lobe
 sits just outside the triangle (S ~ 1e-3 Omega).  lambda = 0 gives the solid angle to ~1e-15.
-Float64 round-off is amplified by the cancellation between wedges, roughly lambda*1e-16*Omega^-1
-relative for long thin triangles (sliver 1e-6 wide, lambda = 1e5: ~1e-3); elsewhere <= 1e-6.
+The band integrals use cancellation-free antiderivatives of (1 - g) and (1 - g^2), so float64
+round-off stays small even where the three wedges cancel (long thin triangles): result spread
+under rescaling of the input <= 1e-8 relative on the random set (1e-7 on values < 1e-19 Omega),
+<= 2e-3 for a sliver of aspect ratio 1e8 with lambda = 1e5 and the lobe just off it.
 Throughput (llvm_ad_rgb, 2 shared CPU cores, 1e6 lanes, warm): K = 1/2/3/4 -> 4.2/2.8/2.4/1.9
 million integrals per second; the K = 3 kernel is ~7900 IR ops and compiles in ~1.2 s.
 """

@@ -114,3 +114,79 @@ def test_scene_change_is_picked_up():
     params.update()
     b = render(scene, integ, spp=1)
     assert b.sum() < 0.9 * a.sum()
+
+
+def _with_blocker(scene_dict, z, y, size):
+    """A black horizontal card in the scene (blocks, reflects nothing)."""
+    scene_dict["blocker"] = {"type": "rectangle", "bsdf": diffuse(0.0),
+                             "to_world": T().translate([0, y, z]).rotate([1, 0, 0], 90).scale(size)}
+    return scene_dict
+
+
+def test_receiver_visibility_raytrace_matches_path_tracer_behind_a_blocker():
+    # A card just above the floor in front of the glossy panel shadows part of its caustic.
+    d = _with_blocker(plane_and_panel(rough_conductor(0.2), res=24), z=0.2, y=0.25, size=[0.6, 0.4, 1])
+    scene = mi.load_dict(d)
+    traced = render(scene, {"type": "sgreflect", "direct": False}, spp=4)
+    unblocked = render(scene, {"type": "sgreflect", "direct": False, "receiver_visibility": "none",
+                               "light_visibility": "none"}, spp=4)
+    ref = indirect_reference(scene, spp=1024, passes=2)
+    e, l1 = energy_ratio(traced, ref), relative_l1(traced, ref)
+    print(f"blocked: energy ratio {e:.3f}, relative L1 {l1:.3f}; without visibility {energy_ratio(unblocked, ref):.3f}")
+    assert abs(e - 1) < 0.15 and l1 < 0.35
+    assert energy_ratio(unblocked, ref) > 1.15      # the blocker matters, and raytrace sees it
+
+
+def test_light_visibility_raytrace_shadows_the_reflector():
+    # A card between the light and the panel: the panel gets (almost) no light, so little to reflect.
+    d = _with_blocker(plane_and_panel(rough_conductor(0.2), res=16), z=0.4, y=1.0, size=[1.2, 1.2, 1])
+    d["light"] = {"type": "point", "position": [0.0, 1.1, 1.6], "intensity": {"type": "rgb", "value": 6.0}}
+    lit = dict(plane_and_panel(rough_conductor(0.2), res=16), light=d["light"])
+    shadowed = render(d, {"type": "sgreflect", "direct": False}, spp=1)
+    open_ = render(lit, {"type": "sgreflect", "direct": False}, spp=1)
+    ref = indirect_reference(mi.load_dict(d), spp=512, passes=1)
+    assert shadowed.sum() < 0.5 * open_.sum()
+    assert abs(shadowed.sum() - ref.sum()) < 0.05 * open_.sum()
+
+
+def test_effects_are_additive():
+    scene = mi.load_dict(plane_and_panel({"type": "roughplastic", "alpha": 0.15,
+                                          "diffuse_reflectance": {"type": "rgb", "value": 0.4}},
+                                         floor={"type": "roughplastic", "alpha": 0.3}, res=16))
+    base = {"type": "sgreflect", "direct": False, "indirect_spp": 1}
+    total = render(scene, {**base, "effects": "all"}, spp=1)
+    parts = [render(scene, {**base, "effects": name}, spp=1)
+             for name in ("diffuse_diffuse", "diffuse_glossy", "glossy_diffuse", "glossy_glossy")]
+    assert all(p.sum() > 0 for p in parts)
+    assert np.allclose(sum(parts), total, rtol=1e-4, atol=1e-6)
+    auto = render(scene, {**base, "effects": "auto"}, spp=1)
+    assert np.allclose(auto, total, rtol=1e-4, atol=1e-6)
+
+
+def test_sphere_reflector_matches_path_tracer():
+    d = plane_and_panel(diffuse(0.5), res=24)
+    del d["panel"]
+    d["ball"] = {"type": "sphere", "center": [0, 0.45, -0.3], "radius": 0.45, "bsdf": rough_conductor(0.25, "ggx", "Cu")}
+    scene = mi.load_dict(d)
+    ours = render(scene, {"type": "sgreflect", "direct": False}, spp=4)
+    ref = indirect_reference(scene, spp=1024, passes=2)
+    e, l1 = energy_ratio(ours, ref), relative_l1(ours, ref)
+    print(f"sphere: energy ratio {e:.3f}, relative L1 {l1:.3f}")
+    assert np.all(np.isfinite(ours)) and ours.min() >= 0
+    assert abs(e - 1) < 0.15 and l1 < 0.35
+
+
+@pytest.mark.parametrize("scale", [1e-3, 1e3])
+def test_scene_scale_does_not_matter(scale):
+    def scaled(s):
+        d = plane_and_panel(rough_conductor(0.1), res=16)
+        for k in ("floor", "panel"):
+            d[k]["to_world"] = T().scale(s) @ d[k]["to_world"]
+        d["light"] = {"type": "point", "position": [0.0, 1.2 * s, 1.6 * s],
+                      "intensity": {"type": "rgb", "value": 6.0 * s * s}}
+        d["sensor"] = sensor(16, origin=(0, 3.0 * s, 4.0 * s), target=(0, 0, 0.3 * s))
+        return d
+    base = render(scaled(1.0), {"type": "sgreflect", "direct": False, "indirect_spp": 1}, spp=1)
+    other = render(scaled(scale), {"type": "sgreflect", "direct": False, "indirect_spp": 1}, spp=1)
+    assert np.all(np.isfinite(other))
+    assert relative_l1(other, base) < 0.02

@@ -119,17 +119,24 @@ def _v3(arr):
     return mi.Vector3d(arr[:, 0], arr[:, 1], arr[:, 2])
 
 
+def _pad(*arrs):
+    """Width-1 inputs are padded to 2 lanes so that every call reuses the same kernel."""
+    n = len(arrs[0])
+    return n, [np.concatenate([x, x]) if n == 1 else x for x in arrs]
+
+
 def run_S(V, p, lam, pieces=3):
-    V = np.asarray(V, float)
+    n, (V, p, lam) = _pad(np.asarray(V, float), np.atleast_2d(np.asarray(p, float)),
+                          np.atleast_1d(np.asarray(lam, float)))
     S = sg_triangle_integral(_v3(V[:, 0]), _v3(V[:, 1]), _v3(V[:, 2]), _v3(p),
-                             mi.Float64(np.asarray(lam, float)), pieces=pieces)
-    return S.numpy()
+                             mi.Float64(lam), pieces=pieces)
+    return S.numpy()[:n]
 
 
 def run_geo(V):
-    V = np.asarray(V, float)
+    n, (V,) = _pad(np.asarray(V, float))
     a, b, c = _v3(V[:, 0]), _v3(V[:, 1]), _v3(V[:, 2])
-    return solid_angle(a, b, c).numpy(), vector_irradiance(a, b, c).numpy().T
+    return solid_angle(a, b, c).numpy()[:n], vector_irradiance(a, b, c).numpy().T[:n]
 
 
 def _unit(v):
@@ -268,14 +275,14 @@ def test_pieces_improve(random_set):
 
 def test_scale_invariance(random_set):
     """Scaling by a power of two is bit-exact; by 1e-3 / 1e3 (inputs rounded) the results agree
-    to float64 round-off amplified by the closed forms' cancellation (measured <= 1e-6)."""
+    to float64 round-off (measured <= 1e-8 where S > 1e-19 Omega)."""
     V, p, lam, *_ = random_set
     S = run_S(V, p, lam)
     om, G = run_geo(V)
     for s in (2.0 ** -10, 2.0 ** 10):
         assert np.array_equal(run_S(V * s, p, lam), S)
     for s in (1e-3, 1e3):
-        assert np.allclose(run_S(V * s, p, lam), S, rtol=3e-6, atol=1e-12 * om.max())
+        assert np.allclose(run_S(V * s, p, lam), S, rtol=1e-7, atol=1e-15 * om.max())
         om_s, G_s = run_geo(V * s)
         assert np.allclose(om_s, om, rtol=1e-12)
         assert np.max(np.linalg.norm(G_s - G, axis=1) / np.linalg.norm(G, axis=1)) < 1e-9
@@ -342,10 +349,14 @@ def test_sliver():
     a = np.array([0.3, -0.2, 2.0])
     b = np.array([-0.4, 0.3, 2.3])
     perp = _unit(np.cross(b - a, np.array([0.0, 0.0, 1.0])))
-    for w in (1e-3, 1e-6):
+    for w in (1e-3, 1e-6, 1e-8):
         V = np.stack([a, b, 0.5 * (a + b) + w * perp])
-        for lam, pax in ((10.0, 0.5 * (a + b)), (1e3, 0.4 * a + 0.6 * b), (1e5, 0.5 * (a + b))):
+        for lam, pax in ((10.0, 0.5 * (a + b)), (1e3, 0.4 * a + 0.6 * b), (1e5, 0.5 * (a + b)),
+                         (1e5, 0.4 * a + 0.6 * b - 3e-3 * perp)):
             _check(V[None], _unit(pax)[None], [lam], rtol=TOL3)
+            # round-off check: the same sliver rescaled
+            S = [run_S(V[None] * s, _unit(pax)[None], [lam])[0] for s in (1.0, 1e-3, 0.7)]
+            assert np.ptp(S) <= 3e-3 * S[0]
 
 
 def test_axis_on_vertex_and_edge():
