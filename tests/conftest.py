@@ -10,8 +10,8 @@ import mitsuba_sgreflect  # noqa: E402,F401  (registers 'sgreflect')
 T = mi.ScalarTransform4f
 
 
-def sensor(res=32, origin=(0, 3.0, 4.0), target=(0, 0, 0.3), fov=45):
-    return {"type": "perspective", "fov": fov,
+def sensor(res=32, origin=(0, 3.0, 4.0), target=(0, 0, 0.3), fov=45, near_clip=1e-2):
+    return {"type": "perspective", "fov": fov, "near_clip": near_clip,
             "to_world": T().look_at(origin=list(origin), target=list(target), up=[0, 1, 0]),
             "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"},
                      "pixel_format": "rgb"},

@@ -184,9 +184,9 @@ def test_scene_scale_does_not_matter(scale):
             d[k]["to_world"] = T().scale(s) @ d[k]["to_world"]
         d["light"] = {"type": "point", "position": [0.0, 1.2 * s, 1.6 * s],
                       "intensity": {"type": "rgb", "value": 6.0 * s * s}}
-        d["sensor"] = sensor(16, origin=(0, 3.0 * s, 4.0 * s), target=(0, 0, 0.3 * s))
+        d["sensor"] = sensor(16, origin=(0, 3.0 * s, 4.0 * s), target=(0, 0, 0.3 * s), near_clip=1e-2 * s)
         return d
     base = render(scaled(1.0), {"type": "sgreflect", "direct": False, "indirect_spp": 1}, spp=1)
     other = render(scaled(scale), {"type": "sgreflect", "direct": False, "indirect_spp": 1}, spp=1)
-    assert np.all(np.isfinite(other))
+    assert np.all(np.isfinite(other)) and base.sum() > 0
     assert relative_l1(other, base) < 0.02
