@@ -50,6 +50,8 @@ million integrals per second; the K = 3 kernel is ~7900 IR ops and compiles in ~
 import drjit as dr
 import mitsuba as mi
 
+from .sg import expm1_stable
+
 _PI = 3.141592653589793
 _HP = 0.5 * _PI
 _TWO_PI = 2.0 * _PI
@@ -58,18 +60,7 @@ _USMALL = 0.1          # Jensen shortcut threshold on lambda*(c_max - c_min)
 _POLE_EPS = 1e-12      # |q x X^| below this: the vertex is on the pole, skip its two edges
 _ANTI_LAMBDA = 30.0    # -p inside and lambda above this: S < 2 pi e^-30, return 0
 
-__all__ = ["solid_angle", "vector_irradiance", "sg_triangle_integral", "expm1"]
-
-
-def expm1(z):
-    """exp(z) - 1 with full float64 relative precision (Taylor series for |z| < 0.1)."""
-    z = mi.Float64(z)
-    small = dr.abs(z) < 0.1
-    zs = dr.select(small, z, 0.0)
-    p = mi.Float64(1.0)
-    for k in range(11, 1, -1):
-        p = dr.fma(zs * (1.0 / k), p, 1.0)
-    return dr.select(small, zs * p, dr.exp(z) - 1.0)
+__all__ = ["solid_angle", "vector_irradiance", "sg_triangle_integral"]
 
 
 def _safe_unit(v):
@@ -220,7 +211,7 @@ def sg_triangle_integral(a, b, c, axis, sharpness, pieces=3):
     for j in range(K):
         d = U * ((2 * j + 1) / (K * K))
         small = d < 1e-2
-        M0 = -expm1(-d)
+        M0 = -expm1_stable(-d)
         M1 = M0 - d * (1.0 - M0)
         ds = dr.select(small, 1.0, d)
         Bc = 12.0 * (M1 - 0.5 * M0 * d) / (ds * ds * ds)

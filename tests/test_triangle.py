@@ -14,7 +14,8 @@ import mitsuba as mi
 mi.set_variant("llvm_ad_rgb")
 
 from mitsuba_sgreflect.triangle import (  # noqa: E402
-    solid_angle, vector_irradiance, sg_triangle_integral, expm1)
+    solid_angle, vector_irradiance, sg_triangle_integral)
+from mitsuba_sgreflect.sg import expm1_stable  # noqa: E402
 
 # ------------------------------------------------------------------------------------------------
 # oracle
@@ -119,24 +120,17 @@ def _v3(arr):
     return mi.Vector3d(arr[:, 0], arr[:, 1], arr[:, 2])
 
 
-def _pad(*arrs):
-    """Width-1 inputs are padded to 2 lanes so that every call reuses the same kernel."""
-    n = len(arrs[0])
-    return n, [np.concatenate([x, x]) if n == 1 else x for x in arrs]
-
-
 def run_S(V, p, lam, pieces=3):
-    n, (V, p, lam) = _pad(np.asarray(V, float), np.atleast_2d(np.asarray(p, float)),
-                          np.atleast_1d(np.asarray(lam, float)))
+    V = np.asarray(V, float)
     S = sg_triangle_integral(_v3(V[:, 0]), _v3(V[:, 1]), _v3(V[:, 2]), _v3(p),
-                             mi.Float64(lam), pieces=pieces)
-    return S.numpy()[:n]
+                             mi.Float64(np.atleast_1d(np.asarray(lam, float))), pieces=pieces)
+    return S.numpy()
 
 
 def run_geo(V):
-    n, (V,) = _pad(np.asarray(V, float))
+    V = np.asarray(V, float)
     a, b, c = _v3(V[:, 0]), _v3(V[:, 1]), _v3(V[:, 2])
-    return solid_angle(a, b, c).numpy()[:n], vector_irradiance(a, b, c).numpy().T[:n]
+    return solid_angle(a, b, c).numpy(), vector_irradiance(a, b, c).numpy().T
 
 
 def _unit(v):
@@ -211,7 +205,7 @@ def random_set():
 # ------------------------------------------------------------------------------------------------
 def test_expm1():
     z = np.concatenate([-np.logspace(-12, 1.5, 200), [0.0], np.logspace(-12, 1.5, 200)])
-    got = expm1(mi.Float64(z)).numpy()
+    got = expm1_stable(mi.Float64(z)).numpy()
     assert np.allclose(got, np.expm1(z), rtol=2e-15, atol=0)
 
 
