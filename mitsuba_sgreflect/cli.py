@@ -13,9 +13,10 @@ import sys
 from pathlib import Path
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
-DEMO_SCENE = SCENES / "glossy_ring.xml"
-# (resolution, reference spp): full demo a few minutes on 2 CPU cores, --quick under a minute.
-DEMO_SETTINGS = {False: (128, 4096), True: (64, 1024)}
+DEMO_SCENE = SCENES / "seminar_triangle_sharp.xml"
+# The sharpest point-light caustic (roughconductor alpha 0.05): what path tracing is worst at.
+# (resolution, reference spp): full demo about a minute on 2 CPU cores, --quick seconds.
+DEMO_SETTINGS = {False: (128, 16384), True: (64, 4096)}
 
 
 class CliError(Exception):

@@ -92,6 +92,7 @@ class Render:
     time_s: float
     compile_s: float = None
     cached: bool = False
+    passes: int = 1
 
 
 def timed_render(scene, integrator=None, spp=0, seed=0):
@@ -107,6 +108,17 @@ def timed_render(scene, integrator=None, spp=0, seed=0):
 def scene_spp(scene):
     """Samples per pixel of the scene's own sampler."""
     return int(scene.sensors()[0].sampler().sample_count())
+
+
+def render_passes(scene, integrator, counts, seed, desc=None):
+    """Average of renders with ``counts[i]`` spp and seeds ``seed + i``, weighted by spp.
+    Returns (image, total seconds); ``desc`` shows a tqdm progress bar."""
+    acc, total = 0.0, 0.0
+    for i, n in enumerate(tqdm(counts, desc=desc, unit="pass", disable=desc is None, leave=False)):
+        img, seconds = timed_render(scene, integrator, spp=n, seed=seed + i)
+        acc = acc + img.astype(np.float64) * (n / sum(counts))
+        total += seconds
+    return np.asarray(acc, np.float32), total
 
 
 # --- cached references -----------------------------------------------------------------------
@@ -165,13 +177,9 @@ def reference(scene_path, spp, max_depth, cache_dir, params=None, pass_spp=256, 
             return Render(image_io.read_exr(exr), spp, meta["time_s"], cached=True)
     integrator = mi.load_dict({"type": "path", "max_depth": int(max_depth)})
     counts = [pass_spp] * (spp // pass_spp) + ([spp % pass_spp] if spp % pass_spp else [])
-    acc, total = np.zeros((resolution[1], resolution[0], 3), np.float64), 0.0
-    for i, n in enumerate(tqdm(counts, desc=f"reference {stem}", unit="pass", disable=not progress,
-                               leave=False)):
-        img, seconds = timed_render(scene, integrator, spp=n, seed=REF_SEED + i)
-        acc += img * (n / spp)
-        total += seconds
-    result = Render(acc.astype(np.float32), spp, total)
+    img, total = render_passes(scene, integrator, counts, REF_SEED,
+                               f"reference {stem}" if progress else None)
+    result = Render(img, spp, total)
     if exr is not None:
         image_io.write_exr(exr, result.image)
         meta_file.write_text(json.dumps(dict(scene=str(scene_path), spp=spp, max_depth=max_depth,
@@ -183,20 +191,19 @@ def reference(scene_path, spp, max_depth, cache_dir, params=None, pass_spp=256, 
 
 # --- the comparison --------------------------------------------------------------------------
 
-def equal_time_render(scene, integrator, target_s, start_spp=16, rounds=4, tol=0.2):
-    """Render with ``integrator`` at the spp whose warm time is ``target_s`` seconds.
-
-    Starts at ``start_spp`` and rescales spp by target/measured (at most 16x a round) until the
-    warm time is within ``tol`` of the target or ``rounds`` are used; each spp is rendered once
-    to compile and once timed. Returns the last timed ``Render``.
-    """
-    spp = start_spp
-    for i in range(rounds):
-        timed_render(scene, integrator, spp=spp, seed=EQUAL_TIME_SEED)   # compile this spp
-        img, seconds = timed_render(scene, integrator, spp=spp, seed=EQUAL_TIME_SEED)
-        if abs(seconds / target_s - 1.0) <= tol or i == rounds - 1:
-            return Render(img, spp, seconds)
-        spp = max(1, int(round(spp * min(target_s / seconds, 16.0))))
+def equal_time_render(scene, integrator, target_s, pass_spp=16):
+    """Render with ``integrator`` for about ``target_s`` seconds (warm): one pass of ``pass_spp``
+    (fewer when even that is too slow) is timed after compiling, then round(target / pass time)
+    passes with seeds EQUAL_TIME_SEED + i are averaged. Returns the ``Render`` of those passes."""
+    for _ in range(2):
+        timed_render(scene, integrator, spp=pass_spp, seed=EQUAL_TIME_SEED)   # compile
+        pass_s = timed_render(scene, integrator, spp=pass_spp, seed=EQUAL_TIME_SEED)[1]
+        if pass_s <= 2 * target_s or pass_spp == 1:
+            break
+        pass_spp = max(1, int(pass_spp * target_s / pass_s))
+    n = max(1, int(round(target_s / pass_s)))
+    img, seconds = render_passes(scene, integrator, [pass_spp] * n, EQUAL_TIME_SEED)
+    return Render(img, pass_spp * n, seconds, passes=n)
 
 
 @dataclass
@@ -253,7 +260,7 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
     Steps: the scene's integrator twice (compile, then warm timing) and, when it is sgreflect
     (has ``properties()``), its indirect part alone (``direct=False``); references ``path``
     md3 and md2 at ``ref_spp`` (cached, see ``reference``); ``path`` md3 (and md2 with the same
-    seed, for its indirect part) at the spp that matches the warm sgreflect time.
+    seeds, for its indirect part) for the warm sgreflect time (``equal_time_render``).
     ``params`` are XML substitutions. Returns a ``Comparison``.
     """
     scene = load_scene(scene_path, params)
@@ -283,8 +290,8 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
     eq = equal_time_render(scene, path3, warm_s)
     eq3, eq_spp = eq.image, eq.spp
     steps.update()
-    eq2, _ = timed_render(scene, mi.load_dict({"type": "path", "max_depth": 2}), spp=eq_spp,
-                          seed=EQUAL_TIME_SEED)
+    eq2, _ = render_passes(scene, mi.load_dict({"type": "path", "max_depth": 2}),
+                           [eq_spp // eq.passes] * eq.passes, EQUAL_TIME_SEED)
     eq_ind = eq3 - eq2
 
     res = Comparison(str(scene_path), film_size(scene), "sgreflect" if has_props else "scene_integrator")

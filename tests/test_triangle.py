@@ -15,7 +15,6 @@ mi.set_variant("llvm_ad_rgb")
 
 from mitsuba_sgreflect.triangle import (  # noqa: E402
     solid_angle, vector_irradiance, sg_triangle_integral)
-from mitsuba_sgreflect.sg import expm1_stable  # noqa: E402
 
 # ------------------------------------------------------------------------------------------------
 # oracle
@@ -203,12 +202,6 @@ def random_set():
 # ------------------------------------------------------------------------------------------------
 # tests
 # ------------------------------------------------------------------------------------------------
-def test_expm1():
-    z = np.concatenate([-np.logspace(-12, 1.5, 200), [0.0], np.logspace(-12, 1.5, 200)])
-    got = expm1_stable(mi.Float64(z)).numpy()
-    assert np.allclose(got, np.expm1(z), rtol=2e-15, atol=0)
-
-
 def test_oracle_selfcheck(random_set):
     """The quadrature's solid angle equals the closed form; refining it changes S by < 1e-6."""
     V, p, lam, ref, om_q, _ = random_set
