@@ -86,11 +86,10 @@ def film_size(scene):
 
 @dataclass
 class Render:
-    """One rendered image and what it cost: ``time_s`` (warm unless noted), ``compile_s`` if measured."""
+    """One rendered image, its spp and its wall time ``time_s`` (see the function that made it)."""
     image: np.ndarray
     spp: int
     time_s: float
-    compile_s: float = None
     cached: bool = False
     passes: int = 1
 
@@ -214,6 +213,7 @@ class Comparison:
     own: str = "sgreflect"   # image name of the scene's own integrator
     images: dict = field(default_factory=dict)
     rows: list = field(default_factory=list)   # reference, own integrator, equal-time path
+    notes: list = field(default_factory=list)  # warnings printed under the table
 
     COLUMNS = (("method", "{}"), ("spp", "{:d}"), ("time_s", "{:.3f}"), ("compile_s", "{:.3f}"),
                ("rel_mse", "{:.3e}"), ("flip", "{:.4f}"), ("ind_rel_l1", "{:.4f}"),
@@ -232,7 +232,7 @@ class Comparison:
                            for i, (c, w) in enumerate(zip(r, widths))) for r in cells]
         lines.insert(1, "-" * len(lines[0]))
         w, h = self.resolution
-        return f"{self.scene}  ({w}x{h})\n" + "\n".join(lines)
+        return "\n".join([f"{self.scene}  ({w}x{h})", *lines, *(f"note: {n}" for n in self.notes)])
 
     def save(self, out_dir, exposure=0.0):
         """Write every image as EXR, ``comparison.png``, ``table.txt`` and ``metrics.json``."""
@@ -308,6 +308,9 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
         dict(method="path md3, equal time", spp=eq_spp, time_s=eq.time_s,
              **_metrics(eq3, ref3.image, eq_ind, ref_ind)),
     ]
+    if eq_spp > ref_spp / 4:
+        res.notes.append(f"the equal-time path render ({eq_spp} spp) is not much less noisy than "
+                         f"the reference ({ref_spp} spp): raise the reference spp to trust its errors")
     steps.update()
     steps.close()
     return res

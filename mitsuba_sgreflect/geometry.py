@@ -156,33 +156,47 @@ def _unit_cylinder():
     return _grid(CYLINDER_SEGMENTS, CYLINDER_RINGS, f)
 
 
-def subdivide(tris, target_edge):
+def subdivide(tris, target_edge, budget):
     """Split triangles 1 -> 4 at their edge midpoints until each longest edge <= its target.
 
-    target_edge: (N,) per-triangle length in scene units (finite > 0). Vertex normals are
-    interpolated linearly and renormalised. Returns (triangles, index of the source triangle).
+    target_edge(triangles, source) -> (N,) lengths in scene units (> 0), evaluated anew at every
+    level (source: index of each triangle's input triangle). At most `budget` triangles come out:
+    when a level would exceed it, the triangles furthest above their target are split first and
+    the subdivision stops there. Vertex normals are interpolated linearly and renormalised.
+    Returns (triangles, source index, whether the budget stopped the subdivision).
     """
-    src = np.arange(len(tris))
-    V, N, T = tris.vertices, tris.normals, np.asarray(target_edge, np.float64)
-    done_V, done_N, done_src = [], [], []
-    while len(V):
-        split = Triangles(V, N, np.zeros(len(V))).max_edge > T
-        done_V.append(V[~split]); done_N.append(N[~split]); done_src.append(src[~split])
-        V, N, T, src = V[split], N[split], T[split], src[split]
-        if not len(V):
+    V, N, src = tris.vertices, tris.normals, np.arange(len(tris))
+    capped = False
+    while True:
+        cur = Triangles(V, N, tris.curvature[src])
+        excess = cur.max_edge / target_edge(cur, src)
+        split = excess > 1
+        room = (budget - len(V)) // 3
+        if split.sum() > room:
+            capped = True
+            split = np.zeros(len(V), bool)
+            split[np.argsort(-excess)[:max(room, 0)]] = True
+            split &= excess > 1
+        if not split.any():
             break
-        mV = 0.5 * (V[:, [0, 1, 2]] + V[:, [1, 2, 0]])          # midpoints of edges 01, 12, 20
-        mN = _normalize(0.5 * (N[:, [0, 1, 2]] + N[:, [1, 2, 0]]))
-        def tri(A, B, C):
-            return np.stack([A, B, C], axis=1)
-        parts_V = [tri(V[:, 0], mV[:, 0], mV[:, 2]), tri(mV[:, 0], V[:, 1], mV[:, 1]),
-                   tri(mV[:, 2], mV[:, 1], V[:, 2]), tri(mV[:, 0], mV[:, 1], mV[:, 2])]
-        parts_N = [tri(N[:, 0], mN[:, 0], mN[:, 2]), tri(mN[:, 0], N[:, 1], mN[:, 1]),
-                   tri(mN[:, 2], mN[:, 1], N[:, 2]), tri(mN[:, 0], mN[:, 1], mN[:, 2])]
-        V, N = np.concatenate(parts_V), np.concatenate(parts_N)
-        T, src = np.tile(T, 4), np.tile(src, 4)
-    src = np.concatenate(done_src)
-    return Triangles(np.concatenate(done_V), np.concatenate(done_N), tris.curvature[src]), src
+        V4, N4 = _split4(V[split], N[split])
+        V = np.concatenate([V[~split], V4])
+        N = np.concatenate([N[~split], N4])
+        src = np.concatenate([src[~split], np.tile(src[split], 4)])
+        if capped:
+            break
+    return Triangles(V, N, tris.curvature[src]), src, capped
+
+
+def _split4(V, N):
+    """The four midpoint children of each triangle (vertices and normals), child-major."""
+    mV = 0.5 * (V[:, [0, 1, 2]] + V[:, [1, 2, 0]])          # midpoints of edges 01, 12, 20
+    mN = _normalize(0.5 * (N[:, [0, 1, 2]] + N[:, [1, 2, 0]]))
+    def children(P, M):
+        return np.concatenate([np.stack(t, axis=1) for t in (
+            (P[:, 0], M[:, 0], M[:, 2]), (M[:, 0], P[:, 1], M[:, 1]),
+            (M[:, 2], M[:, 1], P[:, 2]), (M[:, 0], M[:, 1], M[:, 2]))])
+    return children(V, mV), children(N, mN)
 
 
 def stratified_barycentrics(count):

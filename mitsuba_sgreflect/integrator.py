@@ -31,7 +31,7 @@ PROPERTIES = {
     "effects": (str, "auto", None, ""),
     "area_samples": (int, 16, lambda v: v >= 1, "must be >= 1"),
     "indirect_spp": (int, 4, lambda v: v >= 0, "must be >= 0 (0: the render's spp)"),
-    "max_triangles": (int, 20000, lambda v: v >= 1, "must be >= 1"),
+    "max_triangles": (int, 5000, lambda v: v >= 1, "must be >= 1"),
 }
 
 
@@ -140,7 +140,7 @@ def make_integrator_class():
            - Samples per pixel of the indirect pass; 0 uses the render's spp. (Default: 4)
          * - max_triangles
            - |int|
-           - Cap on the reflector triangles after subdivision. (Default: 20000)
+           - Cap on the reflector triangles after subdivision. (Default: 5000)
         """
 
         def __init__(self, props):

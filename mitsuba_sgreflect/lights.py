@@ -90,6 +90,29 @@ def incident_light(scene, centroids, face_normals, vis_points, bulge, area_sampl
                            for f in ('triangle', 'direction', 'irradiance', 'inv_sharpness')))
 
 
+def facing_any_light(scene, tris, twosided):
+    """Triangles that some reflecting light reaches on a side that reflects (no shadow test).
+
+    Tested at the centroid and at three points near the vertices, with 4 samples per area light.
+    """
+    pts = np.concatenate([tris.centroids[:, None, :], 0.9 * tris.vertices + 0.1 * tris.centroids[:, None, :]], axis=1)
+    n = tris.face_normals
+    P, M = pts.reshape(-1, 3), np.repeat(n, 4, axis=0)
+    lit = np.zeros(len(P), bool)
+    for emitter in reflecting_emitters(scene):
+        uv, _ = _emitter_samples(emitter, 4)
+        K = len(uv)
+        it = dr.zeros(mi.Interaction3f, len(P) * K)
+        it.p = mi.Point3f(*np.repeat(P, K, axis=0).T.astype(np.float32))
+        it.n = mi.Normal3f(*np.repeat(M, K, axis=0).T.astype(np.float32))
+        ds, spec = emitter.sample_direction(it, mi.Point2f(*np.tile(uv, (len(P), 1)).T.astype(np.float32)))
+        E = _rows(spec, len(P) * K).max(axis=1)
+        cos = np.einsum('ij,ij->i', _rows(ds.d, len(P) * K), np.repeat(M, K, axis=0))
+        ok = (E > 0) & ((cos > 0) | np.repeat(np.repeat(twosided, 4), K))
+        lit |= ok.reshape(len(P), K).any(axis=1)
+    return lit.reshape(len(tris), 4).any(axis=1)
+
+
 def _rows(v, n):
     """A Dr.Jit 3-vector (possibly of width 1) as an (n, 3) float64 array."""
     a = np.asarray(v.numpy(), np.float64).reshape(3, -1).T

@@ -28,6 +28,8 @@ EFFECTS = ("diffuse_diffuse", "diffuse_glossy", "glossy_diffuse", "glossy_glossy
 EXTENT_RATIO_DIFFUSE, EXTENT_RATIO_SHARP = 0.25, 0.05
 #: ... and as a fraction of the scene's bounding-box diagonal (receivers close to big triangles).
 EXTENT_RATIO_SCENE = 1.0 / 12.0
+#: ... but never below this fraction of the diagonal (triangles that touch a light).
+MIN_EXTENT_SCENE = 1.0 / 400.0
 
 
 @dataclass
@@ -36,7 +38,7 @@ class Settings:
     light_visibility: str = "raytrace"
     area_samples: int = 16
     visibility_samples: int = 16
-    max_triangles: int = 20000
+    max_triangles: int = 5000
     effects: str = "auto"
 
 
@@ -107,8 +109,7 @@ def prepare(scene, settings: Settings) -> SceneData:
     tri_mat = np.concatenate(tri_mat)
     n_input = len(tris)
 
-    tris, src = _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warned)
-    tri_mat = tri_mat[src]
+    tris, tri_mat = _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warned)
 
     # 3. Light at the triangles and what they reflect.
     fn, sn, cen = tris.face_normals, tris.shading_normals, tris.centroids
@@ -195,7 +196,13 @@ def _light_distance(scene, centroids, emitters):
 
 
 def _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warned):
-    """Subdivide so that each triangle is small against its distance to the light and the scene."""
+    """Subdivide the lit triangles so that each is small against its distance to the light.
+
+    Triangles that no light reaches from the front (or from either side, for two-sided
+    materials) reflect nothing and are dropped first.
+    """
+    lit = lights.facing_any_light(scene, tris, table['twosided'][tri_mat] > 0)
+    tris, tri_mat = tris.select(lit), tri_mat[lit]
     bb = scene.bbox()
     diag = float(np.linalg.norm(np.array(bb.max, np.float64) - np.array(bb.min, np.float64)))
     alpha = table['alpha'][tri_mat]
@@ -203,21 +210,17 @@ def _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warne
     t = np.clip((alpha - 0.1) / 0.4, 0.0, 1.0)
     ratio = np.where(glossy, EXTENT_RATIO_SHARP + t * (EXTENT_RATIO_DIFFUSE - EXTENT_RATIO_SHARP),
                      EXTENT_RATIO_DIFFUSE)
-    dist = _light_distance(scene, tris.centroids, emitters)
-    target = np.minimum(ratio * dist, EXTENT_RATIO_SCENE * diag)
-    # Triangles touching a light (distance ~0) are bounded by the scene criterion alone.
-    target = np.where(target > 1e-6 * diag, target, EXTENT_RATIO_SCENE * diag)
 
-    def predicted(tgt):
-        levels = np.ceil(np.log2(np.maximum(tris.max_edge / tgt, 1.0)))
-        return int(np.sum(4.0 ** levels))
-    scale = 1.0
-    while predicted(target * scale) > settings.max_triangles:
-        scale *= 1.25
-    if scale > 1.0:
-        _warn_once(warned, f"subdivision capped by max_triangles={settings.max_triangles}: triangles "
-                           f"are up to {scale:.2g}x larger than the one-bounce model wants")
-    return geometry.subdivide(tris, target * scale)
+    def target(cur, src):
+        # Near contact with a light the distance goes to 0; MIN_EXTENT_SCENE keeps that finite.
+        dist = np.maximum(_light_distance(scene, cur.centroids, emitters), MIN_EXTENT_SCENE * diag / ratio[src])
+        return np.minimum(ratio[src] * dist, EXTENT_RATIO_SCENE * diag)
+
+    out, src, capped = geometry.subdivide(tris, target, settings.max_triangles)
+    if capped:
+        _warn_once(warned, f"subdivision stopped at max_triangles={settings.max_triangles}: some reflector "
+                           "triangles stay larger than the one-bounce model wants (raise max_triangles)")
+    return out, tri_mat[src]
 
 
 def decide_effects(requested, has_diffuse_reflector, has_glossy_reflector,

@@ -1,0 +1,94 @@
+"""compare.py metrics and reference cache; `sgreflect render` / `compare` end to end (tiny images)."""
+import json
+from pathlib import Path
+
+import mitsuba as mi
+import numpy as np
+import pytest
+
+mi.set_variant("llvm_ad_rgb")
+import mitsuba_sgreflect  # noqa: E402,F401  (registers sgreflect)
+from mitsuba_sgreflect import cli, compare, image_io  # noqa: E402
+
+SCENE = Path(__file__).resolve().parent.parent / "scenes" / "seminar_triangle_sharp.xml"
+TINY = ["-D", "resx=16", "-D", "resy=16"]
+
+
+def test_metrics_identical():
+    ref = np.random.default_rng(0).uniform(0.1, 2.0, (8, 8, 3)).astype(np.float32)
+    assert compare.relative_mse(ref, ref) == 0.0
+    assert compare.relative_l1(ref, ref) == 0.0
+    assert compare.energy_ratio(ref, ref) == 1.0
+    assert compare.flip(ref, ref) == pytest.approx(0.0, abs=1e-6)
+    assert all(isinstance(f(ref, ref), float) for f in (compare.relative_mse, compare.relative_l1,
+                                                         compare.energy_ratio, compare.flip))
+
+
+def test_metrics_known_perturbation():
+    ref = np.full((4, 4, 3), 0.5, np.float32)
+    img = ref + np.float32(0.1)
+    assert compare.relative_mse(img, ref) == pytest.approx(0.01 / (0.25 + 0.01), rel=1e-5)
+    assert compare.relative_mse(img, ref, eps=0.0) == pytest.approx(0.04, rel=1e-5)
+    assert compare.relative_l1(img, ref) == pytest.approx(0.2, rel=1e-5)
+    assert compare.energy_ratio(img, ref) == pytest.approx(1.2, rel=1e-5)
+    assert 0.0 < compare.flip(img, ref) <= 1.0
+
+
+def test_metrics_mixed_pixels():
+    ref = np.zeros((1, 2, 3), np.float32)
+    ref[0, 0] = 1.0                               # one white and one black pixel
+    img = ref.copy()
+    img[0, 1] = 0.1                               # light where the reference is black
+    assert compare.relative_mse(img, ref) == pytest.approx((0.01 / 0.01 * 3) / 6, rel=1e-5)
+    assert compare.relative_l1(img, ref) == pytest.approx(0.3 / 3.0, rel=1e-5)
+    assert compare.energy_ratio(img, ref) == pytest.approx(3.3 / 3.0, rel=1e-5)
+
+
+def test_reference_cache(tmp_path):
+    params = {"resx": 8, "resy": 8}
+    first = compare.reference(SCENE, 4, 2, tmp_path, params, progress=False)
+    second = compare.reference(SCENE, 4, 2, tmp_path, params, progress=False)
+    assert not first.cached and second.cached
+    np.testing.assert_array_equal(first.image, second.image)
+    assert len(list(tmp_path.glob("*.exr"))) == 1
+    key = compare.cache_key(SCENE, 4, 2, (8, 8), params)
+    assert key != compare.cache_key(SCENE, 8, 2, (8, 8), params)
+    assert key != compare.cache_key(SCENE, 4, 3, (8, 8), params)
+    assert key != compare.cache_key(SCENE, 4, 2, (16, 16), params)
+    assert SCENE.parent / "triangle.ply" in compare.referenced_files(SCENE)
+
+
+def test_scene_uses_sgreflect():
+    integrator = compare.load_scene(SCENE, {"resx": 8, "resy": 8}).integrator()
+    assert integrator.properties()["type"] == "sgreflect"
+
+
+def test_cli_render(tmp_path):
+    out = tmp_path / "r.exr"
+    assert cli.main(["render", str(SCENE), "-o", str(out), "--spp", "4", *TINY]) == 0
+    img = image_io.read_exr(out)
+    assert img.shape == (16, 16, 3) and np.isfinite(img).all() and img.max() > 0
+    assert out.with_suffix(".png").is_file()
+
+
+def test_cli_compare(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    argv = ["compare", str(SCENE), "--ref-spp", "16", "--out", str(out),
+            "--cache", str(tmp_path / "cache"), *TINY]
+    assert cli.main(argv) == 0
+    assert "path md3, equal time" in capsys.readouterr().out
+    for name in ("comparison.png", "table.txt", "reference.exr", "reference_indirect.exr",
+                 "sgreflect.exr", "sgreflect_indirect.exr", "path_equal_time.exr"):
+        assert (out / name).is_file(), name
+    rows = json.loads((out / "metrics.json").read_text())["rows"]
+    for row in rows[1:]:
+        for k in ("time_s", "rel_mse", "flip", "ind_rel_l1", "ind_energy"):
+            assert np.isfinite(row[k]), (row["method"], k)
+
+
+def test_cli_bad_input(tmp_path, capsys):
+    assert cli.main(["render", str(tmp_path / "missing.xml"), "-o", str(tmp_path / "x.exr")]) != 0
+    assert "not found" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cli.main(["no-such-command"])
+    assert e.value.code != 0
