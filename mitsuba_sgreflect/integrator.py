@@ -30,7 +30,7 @@ PROPERTIES = {
     "ism_resolution": (int, 64, lambda v: v >= 4, "must be >= 4"),
     "effects": (str, "auto", None, ""),
     "area_samples": (int, 16, lambda v: v >= 1, "must be >= 1"),
-    "indirect_spp": (int, 4, lambda v: v >= 0, "must be >= 0 (0: the render's spp)"),
+    "indirect_spp": (int, 1, lambda v: v >= 0, "must be >= 0 (0: the render's spp)"),
     "max_triangles": (int, 5000, lambda v: v >= 1, "must be >= 1"),
 }
 
@@ -134,10 +134,11 @@ def make_integrator_class():
              ``glossy_diffuse``, ``glossy_glossy`` (reflector_receiver). (Default: auto)
          * - area_samples
            - |int|
-           - Samples per area light, each reflected as an SG light. (Default: 16)
+           - Samples per area light (each with its own shadow test), merged into one SG light per
+             reflector triangle. (Default: 16)
          * - indirect_spp
            - |int|
-           - Samples per pixel of the indirect pass; 0 uses the render's spp. (Default: 4)
+           - Samples per pixel of the indirect pass; 0 uses the render's spp. (Default: 1)
          * - max_triangles
            - |int|
            - Cap on the reflector triangles after subdivision. (Default: 5000)

@@ -6,9 +6,11 @@ direct integrator would see there:
 
 - delta lights (point, spot, directional): one sample, a point light (SG sharpness infinite);
 - area lights: ``area_samples`` stratified samples (a k x k grid of cell centres of Mitsuba's own
-  sampling of the emitter), each treated as an SG light whose solid angle is the sample's share,
-  sharpness 2 pi / (solid angle). With 16 samples a glossy reflector shows a smooth, slightly
-  blurred image of the light rather than 16 separate highlights, at 16 lobes per triangle;
+  sampling of the emitter, 16 by default), each with its own shadow test, merged per triangle
+  into one SG light: its axis the mean direction, its width the spread of the samples plus their
+  own solid angles, its irradiance their sum. One lobe per triangle and area light keeps the
+  kernel as cheap as for a point light; the price is that a large light close to a sharp
+  reflector is reflected as a round blob rather than with its own outline;
 - environment lights light the scene directly only: their one-bounce light is not simulated
   (logged by the integrator).
 
@@ -26,7 +28,8 @@ import mitsuba as mi
 class IncidentLight:
     """One row per (triangle, light sample) that delivers light.
 
-    direction: unit vector from the triangle's centroid toward the light sample.
+    direction: unit vector from the triangle's centroid toward the light sample (for an area
+        light: the axis of the SG light its samples were merged into).
     irradiance: (rgb) irradiance on a plane facing the sample, W/m^2 (no cosine), already
         multiplied by the sample's weight 1/K and by its visibility.
     inv_sharpness: 1/lambda of the sample seen as an SG light; 0 for point and directional lights.
@@ -82,12 +85,39 @@ def incident_light(scene, centroids, face_normals, vis_points, bulge, area_sampl
             vis = _visible_fraction(scene, vis_points, face_normals, bulge, target, centroids, K,
                                     mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection))
             E = E * vis[:, None]
-        keep = np.isfinite(E).all(axis=1) & (E.max(axis=1) > 0)
+        E = np.where(np.isfinite(E), E, 0.0)
+        if K > 1:
+            d, E, inv_lambda = _merge_samples(d.reshape(N, K, 3), E.reshape(N, K, 3),
+                                              inv_lambda.reshape(N, K), face_normals)
+            tri = np.arange(N)
+        keep = E.max(axis=1) > 0
         rows.append(IncidentLight(tri[keep], d[keep], E[keep], inv_lambda[keep]))
     if not rows:
         return IncidentLight(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
     return IncidentLight(*(np.concatenate([getattr(r, f) for r in rows])
                            for f in ('triangle', 'direction', 'irradiance', 'inv_sharpness')))
+
+
+def _merge_samples(d, E, inv_lambda, normals):
+    """One SG light per triangle from its K samples of an area light (d, E: (N, K, 3)).
+
+    Axis: the irradiance-weighted mean direction; width: the spread of the sample directions
+    (von Mises-Fisher estimate 1/lambda = (1 - r^2) / (r (3 - r^2)) from the mean resultant
+    length r) plus the samples' own mean width; irradiance: the sum, scaled so that the merged
+    light gives the triangle the same cosine-weighted irradiance as its samples.
+    """
+    w = E.sum(axis=2)
+    W = w.sum(axis=1)
+    m = np.einsum('nk,nkj->nj', w, d) / np.maximum(W, 1e-300)[:, None]
+    r = np.clip(np.linalg.norm(m, axis=1), 1e-6, 1 - 1e-9)
+    axis = m / r[:, None]
+    inv_spread = (1 - r * r) / (r * (3 - r * r))
+    inv = inv_spread + np.einsum('nk,nk->n', w, inv_lambda) / np.maximum(W, 1e-300)
+    cos_k = np.maximum(np.einsum('nkj,nj->nk', d, normals), 0.0)
+    cos_axis = np.abs(np.einsum('nj,nj->n', axis, normals))
+    scale = np.einsum('nk,nk->n', w, cos_k) / np.maximum(W * cos_axis, 1e-12)
+    scale = np.where(cos_axis > 1e-3, np.minimum(scale, 4.0), 1.0)
+    return axis, E.sum(axis=1) * scale[:, None], inv
 
 
 def facing_any_light(scene, tris, twosided):
