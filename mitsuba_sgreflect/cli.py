@@ -117,7 +117,7 @@ def parser():
 
     c = sub.add_parser("compare", help="side by side with Mitsuba's path tracer (max_depth=3)")
     c.add_argument("scene")
-    c.add_argument("--ref-spp", type=int, default=1024, help="reference spp (default: %(default)s)")
+    c.add_argument("--ref-spp", type=int, default=8192, help="reference spp (default: %(default)s)")
     common(c)
     c.add_argument("-D", dest="define", action="append", metavar="NAME=VALUE",
                    help="XML substitution, e.g. -D resx=64 (repeatable)")

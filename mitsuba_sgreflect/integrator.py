@@ -187,9 +187,9 @@ def make_integrator_class():
             self.prepare(scene)
             ind_spp = self.opts["indirect_spp"]
             spp_eff = spp or sensor.sampler().sample_count()
-            passes = [("all", seed, spp)]
+            passes = [("all", seed, spp_eff)]
             if self.opts["direct"] and self.opts["indirect"] and develop and ind_spp not in (0, spp_eff):
-                passes = [("direct", seed, spp), ("indirect", seed + INDIRECT_SEED_OFFSET, ind_spp)]
+                passes = [("direct", seed, spp_eff), ("indirect", seed + INDIRECT_SEED_OFFSET, ind_spp)]
             img = None
             try:
                 self._in_base_render = True
@@ -204,6 +204,9 @@ def make_integrator_class():
             finally:
                 self._in_base_render = False
                 self._pass = "all"
+                # Mitsuba's render() keeps the spp it was given in the sensor's sampler; leave the
+                # sampler as the scene defined it, not at the indirect pass's count.
+                sensor.sampler().set_sample_count(spp_eff)
             return img
 
         def sample(self, scene, sampler, ray, medium=None, active=True):

@@ -1,7 +1,7 @@
 """Write the shipped test scenes (Mitsuba XML 3.0.0 + small binary PLY) into this folder.
 
 Run ``python scenes/make_scenes.py``. Needs only numpy. Every scene takes the XML substitutions
-``spp`` (16), ``resx`` (128) and ``resy`` (128), uses a perspective sensor with a box
+``spp`` (64), ``resx`` (128) and ``resy`` (128), uses a perspective sensor with a box
 reconstruction filter and renders with ``<integrator type="sgreflect"/>`` (its defaults).
 World units are metres-ish, +y is up; light intensities are in Mitsuba's units (W/sr for point
 lights, W/(m² sr) for area lights).
@@ -56,7 +56,7 @@ def half_ring(radius=1.0, height=0.5, segments=128):
 
 
 HEADER = """<scene version="3.0.0">
-    <default name="spp" value="16"/>
+    <default name="spp" value="64"/>
     <default name="resx" value="128"/>
     <default name="resy" value="128"/>
 

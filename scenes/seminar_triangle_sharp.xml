@@ -1,5 +1,5 @@
 <scene version="3.0.0">
-    <default name="spp" value="16"/>
+    <default name="spp" value="64"/>
     <default name="resx" value="128"/>
     <default name="resy" value="128"/>
 

@@ -190,3 +190,14 @@ def test_scene_scale_does_not_matter(scale):
     other = render(scaled(scale), {"type": "sgreflect", "direct": False, "indirect_spp": 1}, spp=1)
     assert np.all(np.isfinite(other)) and base.sum() > 0
     assert relative_l1(other, base) < 0.02
+
+
+def test_repeated_renders_keep_the_scene_spp():
+    d = plane_and_panel(rough_conductor(0.2), res=16)
+    d["sensor"]["sampler"]["sample_count"] = 32
+    scene = mi.load_dict(d)
+    integ = mi.load_dict({"type": "sgreflect", "indirect_spp": 1})
+    first = render(scene, integ, spp=0)
+    second = render(scene, integ, spp=0)
+    assert scene.sensors()[0].sampler().sample_count() == 32
+    assert np.array_equal(first, second)     # same seed, same spp: the same image
