@@ -66,12 +66,12 @@ def cmd_render(args):
     print(f"[sgreflect] {seconds:.3f} s (compilation included); wrote {out} and {out.with_suffix('.png')}")
 
 
-def _run_compare(scene, ref_spp, out, cache, defines, variant, exposure):
+def _run_compare(scene, ref_spp, out, cache, defines, variant, exposure, balance):
     from . import compare
     mi = _set_variant(variant)
     print(f"[sgreflect] comparing {scene} against Mitsuba path ({mi.variant()}, reference "
           f"{ref_spp} spp, cache {cache})")
-    res = compare.compare(scene, ref_spp=ref_spp, params=defines, cache_dir=cache)
+    res = compare.compare(scene, ref_spp=ref_spp, params=defines, cache_dir=cache, balance=balance)
     print(res.table())
     res.save(out, exposure)
     print(f"[sgreflect] wrote {Path(out) / 'comparison.png'}, the EXRs and table.txt into {out}")
@@ -82,14 +82,14 @@ def cmd_compare(args):
     scene = _scene_file(args.scene)
     out = args.out or Path("out") / scene.stem
     _run_compare(scene, args.ref_spp, out, args.cache, _defines(args.define), args.variant,
-                 args.exposure)
+                 args.exposure, not args.no_balance)
 
 
 def cmd_demo(args):
     res, ref_spp = DEMO_SETTINGS[args.quick]
     out = args.out or Path("out") / ("demo_quick" if args.quick else "demo")
     _run_compare(_scene_file(DEMO_SCENE), ref_spp, out, args.cache,
-                 {"resx": res, "resy": res}, args.variant, 0.0)
+                 {"resx": res, "resy": res}, args.variant, 0.0, not args.no_balance)
 
 
 def parser():
@@ -103,6 +103,9 @@ def parser():
         q.add_argument("--cache", default=".cache/references",
                        help="folder for cached reference renders (default: %(default)s)")
         q.add_argument("--out", type=Path, help="output folder (default: out/<scene name>)")
+        q.add_argument("--no-balance", action="store_true",
+                       help="render sgreflect at the scene's spp instead of giving its direct pass "
+                            "about as much time as its indirect pass")
 
     r = sub.add_parser("render", help="render a scene with its own integrator")
     r.add_argument("scene")

@@ -254,13 +254,29 @@ def _metrics(img, ref, ind=None, ref_ind=None):
     return m
 
 
-def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True):
+def balanced_spp(scene, integ, spp, indirect_s, max_factor=64):
+    """spp for sgreflect's direct pass so that it costs about as long as its indirect pass.
+
+    The indirect part is noise-free, the direct part is Mitsuba's Monte Carlo: at a given time
+    budget the full image's error is lowest when the direct pass gets a comparable share of it.
+    Between the scene's spp and max_factor times that, in powers of two.
+    """
+    direct = mi.load_dict({**integ.properties(), "indirect": False})
+    timed_render(scene, direct, spp=spp)                       # compile
+    direct_s = timed_render(scene, direct, spp=spp)[1]
+    factor = 2 ** int(np.clip(np.floor(np.log2(max(indirect_s / max(direct_s, 1e-6), 1.0))),
+                              0, np.log2(max_factor)))
+    return int(spp * factor)
+
+
+def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True, balance=True):
     """Render ``scene_path`` with its own integrator and with Mitsuba's ``path`` and measure both.
 
     Steps: the scene's integrator twice (compile, then warm timing) and, when it is sgreflect
     (has ``properties()``), its indirect part alone (``direct=False``); references ``path``
     md3 and md2 at ``ref_spp`` (cached, see ``reference``); ``path`` md3 (and md2 with the same
-    seeds, for its indirect part) for the warm sgreflect time (``equal_time_render``).
+    seeds, for its indirect part) for the warm sgreflect time (``equal_time_render``). With
+    ``balance``, sgreflect's direct pass gets the spp of ``balanced_spp`` instead of the scene's.
     ``params`` are XML substitutions. Returns a ``Comparison``.
     """
     scene = load_scene(scene_path, params)
@@ -270,14 +286,17 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
     spp = scene_spp(scene)
     steps = tqdm(total=5, desc="compare", unit="step", disable=not progress, leave=False)
 
-    _, first_s = timed_render(scene)
-    own, warm_s = timed_render(scene)
     has_props = hasattr(integ, "properties")
     own_name = "sgreflect" if has_props else f"scene integrator ({integ.class_name()})"
     own_ind = None
     if has_props:
         ind_integ = mi.load_dict({**integ.properties(), "direct": False})
-        own_ind = timed_render(scene, ind_integ)[0]
+        timed_render(scene, ind_integ)                         # compile (and pre-render)
+        own_ind, ind_s = timed_render(scene, ind_integ)
+        if balance:
+            spp = balanced_spp(scene, integ, spp, ind_s)
+    _, first_s = timed_render(scene, spp=spp)
+    own, warm_s = timed_render(scene, spp=spp)
     steps.update()
 
     ref3 = reference(scene_path, ref_spp, 3, cache_dir, params, progress=progress)
