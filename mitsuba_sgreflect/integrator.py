@@ -3,6 +3,7 @@ import logging
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 from . import one_bounce, scene_data
 
@@ -61,13 +62,21 @@ def read_properties(props):
 
 
 def scene_fingerprint(scene):
-    """Hash of every scene parameter; an edit through mi.traverse(...).update() changes it."""
+    """Hash of every scene parameter; an edit through mi.traverse(...).update() changes it.
+
+    Small parameters (colours, scalars, transforms) are hashed by value: a literal assigned in
+    place of another literal can keep its JIT index. Large buffers are hashed by their JIT
+    variable indices, which every assignment renews (as SceneParameters.update() itself does).
+    """
     params = mi.traverse(scene)
     items = []
     for k in params.keys():
         v = params[k]
-        if dr.is_array_v(v) or hasattr(v, 'matrix'):
-            v = tuple(dr.detail.collect_indices(v))
+        if hasattr(v, 'matrix'):
+            v = v.matrix
+        if dr.is_array_v(v):
+            v = tuple(np.asarray(v).ravel().tolist()) if dr.width(v) <= 64 \
+                else tuple(dr.detail.collect_indices(v))
         items.append((k, v))
     return hash(tuple(items))
 

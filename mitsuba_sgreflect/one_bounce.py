@@ -1,8 +1,8 @@
 """The render-time kernel: one-bounce light at a receiver from every reflector (ALGORITHM.md §3.3–3.4).
 
 For a receiver x (normal n, direction o toward the camera) and a reflector triangle T seen from x
-as the spherical triangle Omega_T, with omega* the direction from x to T's centroid (the smooth
-factors are taken there):
+as the spherical triangle Omega_T, with omega* the direction in which the smooth factors are taken
+(the centroid direction, turned toward the lobe's axis for lobes sharp against the triangle):
 
   diffuse -> diffuse  L_d T(n_T.r) k_d/pi T(n.omega*) T(n.o) max(0, n . Gamma_T)   (Gamma_T exact)
   diffuse -> glossy   L_d T(n_T.r) H(omega*) S_T(p_x, lambda_x)
@@ -89,6 +89,9 @@ def receiver(si, buffers, active):
 #: A lobe whose value at the triangle's closest direction is below this fraction of its peak
 #: is skipped (its contribution is bounded by CULL x peak x solid angle).
 CULL = 1e-5
+#: Receiver-visibility shadow rays aim at the centroid and at these points toward each vertex
+#: (barycentric weight of the vertex).
+VIS_TOWARD_VERTEX = 0.6
 
 
 @dataclass
@@ -96,7 +99,7 @@ class _Reflector:
     """One reflector triangle as seen from the receivers (world space, Float64 vertices)."""
     a: list             # vertices minus the receiver position (mi.Vector3d)
     centroid: mi.Point3f
-    target: mi.Point3f  # where shadow rays toward the triangle end (off a tessellated curved surface)
+    targets: list       # where the shadow rays toward the triangle end (see VIS_TOWARD_VERTEX)
     normal: mi.Vector3f
     w: mi.Vector3f      # omega*: unit direction from the receiver to the centroid
     cos_radius: mi.Float  # cosine of the angular radius of the triangle seen from the receiver
@@ -117,8 +120,12 @@ def _reflector(buffers, i, x, p, active):
                                          dr.squared_norm(v[2] - centroid))))
     sin_r = dr.minimum(radius / dr.maximum(dist, 1e-30), 1.0)
     h = -dr.dot(d, normal)
-    target = centroid_f + normal * (dr.sign(h) * dr.gather(mi.Float, buffers['bulge'], i, active))
-    return _Reflector(a=a, centroid=centroid_f, target=target, normal=normal, w=d / dr.maximum(dist, 1e-30),
+    # Shadow-ray targets: the centroid and a point toward each vertex, lifted off a tessellated
+    # curved surface by its bulge (toward the receiver's side).
+    lift = normal * (dr.sign(h) * dr.gather(mi.Float, buffers['bulge'], i, active))
+    targets = [centroid_f + lift] + [mi.Point3f(VIS_TOWARD_VERTEX * vk + (1.0 - VIS_TOWARD_VERTEX) * centroid) + lift
+                                     for vk in v]
+    return _Reflector(a=a, centroid=centroid_f, targets=targets, normal=normal, w=d / dr.maximum(dist, 1e-30),
                       cos_radius=dr.safe_sqrt(1.0 - sin_r * sin_r), height=h,
                       off_plane=dr.abs(h) > 1e-5 * dist)
 
@@ -133,11 +140,37 @@ def _may_reach(T, axis, sharpness, log_amplitude=0.0):
     return log_amplitude + sharpness * (c_up - 1.0) > dr.log(CULL)
 
 
+def _peak_direction(T, axis, sharpness):
+    """Representative direction omega* for the smooth factors of one lobe over triangle T.
+
+    The centroid direction for broad lobes; for lobes sharp against the triangle's angular
+    radius r, the direction of the triangle nearest the lobe's axis (the centroid direction turned
+    toward the axis by at most r), where the SG's mass lies. The blend weight is
+    lambda r^2 / (1 + lambda r^2).
+    """
+    sin_r = dr.safe_sqrt(1.0 - T.cos_radius * T.cos_radius)
+    r = dr.atan2(sin_r, T.cos_radius)
+    cos_a = dr.clip(dr.dot(T.w, axis), -1.0, 1.0)
+    angle = dr.acos(cos_a)
+    t = sharpness * r * r / (1.0 + sharpness * r * r)
+    step = dr.minimum(angle, r) * t
+    # unit vector in the plane of (w, axis), perpendicular to w
+    perp = axis - cos_a * T.w
+    perp_n = dr.norm(perp)
+    turn = dr.select(perp_n > 1e-7, perp / dr.maximum(perp_n, 1e-7), 0.0)
+    return dr.normalize(T.w * dr.cos(step) + turn * dr.sin(step))
+
+
 def _visible(scene, si, T, visibility, active):
-    """Reflector -> receiver visibility: a shadow ray toward the triangle's centroid."""
+    """Reflector -> receiver visibility: the fraction of 4 shadow rays (toward the centroid and
+    toward each vertex) that reach the triangle; 0 or 1 would make partly hidden large triangles
+    blink on and off across a receiver."""
     if visibility == 'none':
-        return mi.Bool(active)
-    return active & ~scene.ray_test(si.spawn_ray_to(T.target), active)
+        return dr.select(active, 1.0, 0.0)
+    seen = mi.Float(0.0)
+    for target in T.targets:
+        seen += dr.select(active & ~scene.ray_test(si.spawn_ray_to(target), active), 0.25, 0.0)
+    return seen
 
 
 def _sg_integral(T, axis, sharpness, pieces, active):
@@ -169,10 +202,12 @@ def indirect(scene, si, data, rec, active, pieces, visibility):
             term = mi.Color3f(0.0)
             if fx['diffuse_diffuse']:
                 gamma = mi.Vector3f(triangle.vector_irradiance(*T.a))
-                term += dr.select(seen & dd, rec.diffuse_factor(T.w) * dr.maximum(dr.dot(rec.n, gamma), 0.0), 0.0)
+                term += dr.select(dd, rec.diffuse_factor(T.w) * dr.maximum(dr.dot(rec.n, gamma), 0.0), 0.0)
             if fx['diffuse_glossy']:
-                term += rec.glossy_factor(T.w) * _sg_integral(T, rec.lobe_axis, rec.lobe_sharpness, pieces, seen & dg)
-            return i + 1, acc + Ld * term
+                w = _peak_direction(T, rec.lobe_axis, rec.lobe_sharpness)
+                term += rec.glossy_factor(w) * _sg_integral(T, rec.lobe_axis, rec.lobe_sharpness, pieces,
+                                                            dg & (seen > 0))
+            return i + 1, acc + Ld * term * seen
         _, L = dr.while_loop((mi.UInt32(0), L), lambda i, acc: active & (i < data.n_triangles), body,
                              labels=('i', 'L'), label='sgreflect_diffuse_reflectors')
 
@@ -193,16 +228,18 @@ def indirect(scene, si, data, rec, active, pieces, visibility):
             seen = _visible(scene, si, T, visibility, gd | gg)
             term = mi.Color3f(0.0)
             if fx['glossy_diffuse']:
-                S = _sg_integral(T, axis, lam, pieces, seen & gd)
-                term += rec.diffuse_factor(T.w) * (dr.maximum(dr.dot(rec.n, T.w), 0.0) * S)
+                S = _sg_integral(T, axis, lam, pieces, gd & (seen > 0))
+                w = _peak_direction(T, axis, lam)
+                term += rec.diffuse_factor(w) * (dr.maximum(dr.dot(rec.n, w), 0.0) * S)
             if fx['glossy_glossy']:
                 # the product lobe in Float64: its sharpness and log-amplitude come from
                 # differences of large numbers (ALGORITHM.md §2.2)
                 p, lam_p, log_mu = sg.sg_product(mi.Vector3d(axis), mi.Float64(lam),
                                                  mi.Vector3d(rec.lobe_axis), mi.Float64(rec.lobe_sharpness))
-                S = _sg_integral(T, p, lam_p, pieces, seen & gg)
-                term += rec.glossy_factor(T.w) * (S * mi.Float(dr.exp(log_mu)))
-            return j + 1, acc + A * term
+                S = _sg_integral(T, p, lam_p, pieces, gg & (seen > 0))
+                w = _peak_direction(T, mi.Vector3f(p), mi.Float(lam_p))
+                term += rec.glossy_factor(w) * (S * mi.Float(dr.exp(log_mu)))
+            return j + 1, acc + A * term * seen
         _, L = dr.while_loop((mi.UInt32(0), L), lambda j, acc: active & (j < data.n_lobes), body,
                              labels=('j', 'L'), label='sgreflect_glossy_lobes')
     return L

@@ -70,14 +70,14 @@ def test_indirect_matches_path_tracer(case):
 
 
 def test_registration_follows_variant():
-    assert "sgreflect" in str(mi.load_dict({"type": "sgreflect"}))
+    assert "SGReflectIntegrator" in str(mi.load_dict({"type": "sgreflect"}))
     mi.set_variant("scalar_rgb")
     try:
         with pytest.raises(Exception, match="scalar"):
             mi.load_dict({"type": "sgreflect"})
     finally:
         mi.set_variant("llvm_ad_rgb")
-    assert "sgreflect" in str(mi.load_dict({"type": "sgreflect"}))
+    assert "SGReflectIntegrator" in str(mi.load_dict({"type": "sgreflect"}))
 
 
 @pytest.mark.parametrize("props, message", [
@@ -93,15 +93,26 @@ def test_bad_property_values_are_named(props, message):
         mi.load_dict({"type": "sgreflect", **props})
 
 
+def _messages(exc):
+    """The error's message and those of the errors it was raised from (mi.render wraps them)."""
+    out = []
+    while exc is not None:
+        out.append(str(exc))
+        exc = exc.__cause__ or exc.__context__
+    return " | ".join(out)
+
+
 def test_scene_without_emitter_or_reflector_is_an_error():
     no_light = plane_and_panel(diffuse(0.5))
     del no_light["light"]
     no_light["env"] = {"type": "constant"}       # lights directly, reflects nothing we simulate
-    with pytest.raises(Exception, match="no light"):
+    with pytest.raises(Exception) as e:
         render(no_light, {"type": "sgreflect"}, spp=1)
+    assert "no light that can be reflected" in _messages(e.value)
     black = plane_and_panel(diffuse(0.0), floor=diffuse(0.0))
-    with pytest.raises(Exception, match="reflects"):
+    with pytest.raises(Exception) as e:
         render(black, {"type": "sgreflect"}, spp=1)
+    assert "no surface that reflects light" in _messages(e.value)
 
 
 def test_scene_change_is_picked_up():
