@@ -5,13 +5,11 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import one_bounce, scene_data
+from . import indirect_pass, one_bounce, scene_data
 
 log = logging.getLogger("sgreflect")
 
 VISIBILITY_MODES = ("raytrace", "none")
-#: Seed offset of the indirect pass, so that its pixel jitter is independent of the direct pass.
-INDIRECT_SEED_OFFSET = 0x5F3759DF
 LATER_MODES = {"vsm": "light_visibility", "ism": "receiver_visibility"}
 
 # name: (type, default, check, message) -- the order is the docstring's.
@@ -31,7 +29,7 @@ PROPERTIES = {
     "ism_resolution": (int, 64, lambda v: v >= 4, "must be >= 4"),
     "effects": (str, "auto", None, ""),
     "area_samples": (int, 16, lambda v: v >= 1, "must be >= 1"),
-    "indirect_spp": (int, 1, lambda v: v >= 0, "must be >= 0 (0: the render's spp)"),
+    "edge_spp": (int, 16, lambda v: v >= 1, "must be >= 1"),
     "max_triangles": (int, 5000, lambda v: v >= 1, "must be >= 1"),
 }
 
@@ -93,8 +91,8 @@ def make_integrator_class():
         computed analytically with Spherical Gaussians (Xu et al. 2014): every reflector triangle's
         reflected light is an SG lobe (glossy) or a constant (diffuse) per light sample, multiplied
         with the receiver's BRDF lobe and integrated in closed form over the triangle's spherical
-        projection. The indirect part is noise-free; it is rendered with ``indirect_spp`` samples
-        per pixel (for anti-aliasing) and added to the direct image.
+        projection. The indirect part is noise-free: it is shaded at pixel centres, supersampled
+        on edges (``edge_spp``), and added to the direct image.
 
         .. pluginparameters::
 
@@ -145,9 +143,10 @@ def make_integrator_class():
            - |int|
            - Samples per area light (each with its own shadow test), merged into one SG light per
              reflector triangle. (Default: 16)
-         * - indirect_spp
+         * - edge_spp
            - |int|
-           - Samples per pixel of the indirect pass; 0 uses the render's spp. (Default: 1)
+           - The indirect light is shaded once at each pixel centre, and with this many samples
+             (a k x k grid) in pixels on silhouettes and creases. (Default: 16)
          * - max_triangles
            - |int|
            - Cap on the reflector triangles after subdivision. (Default: 5000)
@@ -194,33 +193,43 @@ def make_integrator_class():
             if isinstance(sensor, int):
                 sensor = scene.sensors()[sensor]
             self.prepare(scene)
-            ind_spp = self.opts["indirect_spp"]
-            spp_eff = spp or sensor.sampler().sample_count()
-            passes = [("all", seed, spp_eff)]
-            if self.opts["direct"] and self.opts["indirect"] and develop and ind_spp not in (0, spp_eff):
-                passes = [("direct", seed, spp_eff), ("indirect", seed + INDIRECT_SEED_OFFSET, ind_spp)]
+            # Direct light: Mitsuba's pipeline (calling the C++ base from this very frame).
+            # Indirect light: indirect_pass (pixel centres, supersampled edges). Without
+            # `develop` (no image to add to), both go through sample() per Monte Carlo sample.
+            single = not develop or not self.opts["indirect"]
+            self._pass = "all" if single else "direct"
             img = None
-            try:
-                self._in_base_render = True
-                for name, s, n in passes:
-                    self._pass = name
-                    out = mi.SamplingIntegrator.render(self, scene, sensor, s, n, develop, evaluate)
-                    if img is None:
-                        img = out
-                        dr.eval(img)    # the film is reused by the next pass: materialise first
-                    else:
-                        img = img + out
-            finally:
-                self._in_base_render = False
-                self._pass = "all"
-                # Mitsuba's render() keeps the spp it was given in the sensor's sampler; leave the
-                # sampler as the scene defined it, not at the indirect pass's count.
-                sensor.sampler().set_sample_count(spp_eff)
-            return img
+            if single or self.opts["direct"]:
+                try:
+                    self._in_base_render = True
+                    img = mi.SamplingIntegrator.render(self, scene, sensor, seed, spp, develop, evaluate)
+                finally:
+                    self._in_base_render = False
+                    self._pass = "all"
+            if single:
+                return img
+            ind = indirect_pass.render(lambda ray: self._shade_indirect(scene, ray), sensor,
+                                       self.opts["edge_spp"])
+            if img is None:
+                return mi.TensorXf(ind)
+            channels = img.shape[2]
+            full = np.zeros(ind.shape[:2] + (channels,), np.float32)
+            full[..., :3] = ind                 # film channels beyond RGB (alpha, ...) get nothing
+            return img + mi.TensorXf(full)
+
+        def _shade_indirect(self, scene, ray):
+            """Indirect radiance, shape id and normal of the first hit of each ray (indirect_pass)."""
+            si = scene.ray_intersect(ray)
+            valid = si.is_valid()
+            rec, on = one_bounce.receiver(si, self.data.buffers, mi.Bool(valid))
+            L = one_bounce.indirect(scene, si, self.data, rec, on, self.opts["pieces"],
+                                    self.opts["receiver_visibility"])
+            shape = dr.select(valid, dr.reinterpret_array(mi.UInt32, si.shape), 0xFFFFFFFF)
+            return dr.select(dr.isfinite(L), L, 0.0), shape, dr.select(valid, si.n, 0.0)
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
-            do_direct = self.opts["direct"] and self._pass in ("all", "direct")
-            do_indirect = self.opts["indirect"] and self._pass in ("all", "indirect")
+            do_direct = self.opts["direct"]
+            do_indirect = self.opts["indirect"] and self._pass == "all"
             L = mi.Spectrum(0.0)
             valid = mi.Bool(active)
             if do_direct:
@@ -229,8 +238,9 @@ def make_integrator_class():
                 si = scene.ray_intersect(ray, active)
                 on = mi.Bool(active) & si.is_valid()
                 rec, on = one_bounce.receiver(si, self.data.buffers, on)
-                L += one_bounce.indirect(scene, si, self.data, rec, on, self.opts["pieces"],
+                Li = one_bounce.indirect(scene, si, self.data, rec, on, self.opts["pieces"],
                                          self.opts["receiver_visibility"])
+                L += dr.select(dr.isfinite(Li), Li, 0.0)
                 if not do_direct:
                     valid = si.is_valid()
             return L, valid, []

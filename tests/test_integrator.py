@@ -37,9 +37,9 @@ def test_direct_agrees_with_path_depth_2():
 
 def test_full_image_is_direct_plus_indirect():
     scene = mi.load_dict(plane_and_panel(rough_conductor(0.2)))
-    full = render(scene, {"type": "sgreflect", "indirect_spp": 4}, spp=8)   # two passes: 8 + 4 spp
+    full = render(scene, {"type": "sgreflect"}, spp=8)      # Mitsuba's direct pass + the indirect pass
     d = render(scene, {"type": "sgreflect", "indirect": False}, spp=8)
-    i = render(scene, {"type": "sgreflect", "direct": False, "indirect_spp": 4}, spp=4, seed=0x5F3759DF)
+    i = render(scene, {"type": "sgreflect", "direct": False}, spp=8, seed=17)   # deterministic
     assert np.allclose(full, d + i, atol=1e-5)
 
 
@@ -60,7 +60,7 @@ CASES = {
 def test_indirect_matches_path_tracer(case):
     bsdf, light, panel = CASES[case]
     scene = mi.load_dict(plane_and_panel(bsdf, light=light, panel=panel, res=24))
-    ours = render(scene, {"type": "sgreflect", "direct": False, "indirect_spp": 4}, spp=4)
+    ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
     ref = indirect_reference(scene, spp=1024, passes=2)
     assert np.all(np.isfinite(ours)) and ours.min() >= 0
     e, l1 = energy_ratio(ours, ref), relative_l1(ours, ref)
@@ -85,7 +85,7 @@ def test_registration_follows_variant():
     ({"light_visibility": "shadowmap"}, "light_visibility"),
     ({"receiver_visibility": "ism"}, "not available yet"),
     ({"effects": "diffuse_diffuse,caustics"}, "caustics"),
-    ({"indirect_spp": -1}, "indirect_spp"),
+    ({"edge_spp": 0}, "edge_spp"),
     ({"cut_error": -0.5}, "cut_error"),
 ])
 def test_bad_property_values_are_named(props, message):
@@ -117,7 +117,7 @@ def test_scene_without_emitter_or_reflector_is_an_error():
 
 def test_scene_change_is_picked_up():
     scene = mi.load_dict(plane_and_panel(diffuse([0.8, 0.8, 0.8])))
-    integ = mi.load_dict({"type": "sgreflect", "direct": False, "indirect_spp": 1})
+    integ = mi.load_dict({"type": "sgreflect", "direct": False, "edge_spp": 1})
     a = render(scene, integ, spp=1)
     params = mi.traverse(scene)
     key = [k for k in params.keys() if k.endswith("reflectance.value")][0]
@@ -164,7 +164,7 @@ def test_effects_are_additive():
     scene = mi.load_dict(plane_and_panel({"type": "roughplastic", "alpha": 0.15,
                                           "diffuse_reflectance": {"type": "rgb", "value": 0.4}},
                                          floor={"type": "roughplastic", "alpha": 0.3}, res=16))
-    base = {"type": "sgreflect", "direct": False, "indirect_spp": 1}
+    base = {"type": "sgreflect", "direct": False, "edge_spp": 1}
     total = render(scene, {**base, "effects": "all"}, spp=1)
     parts = [render(scene, {**base, "effects": name}, spp=1)
              for name in ("diffuse_diffuse", "diffuse_glossy", "glossy_diffuse", "glossy_glossy")]
@@ -197,8 +197,8 @@ def test_scene_scale_does_not_matter(scale):
                       "intensity": {"type": "rgb", "value": 6.0 * s * s}}
         d["sensor"] = sensor(16, origin=(0, 3.0 * s, 4.0 * s), target=(0, 0, 0.3 * s), near_clip=1e-2 * s)
         return d
-    base = render(scaled(1.0), {"type": "sgreflect", "direct": False, "indirect_spp": 1}, spp=1)
-    other = render(scaled(scale), {"type": "sgreflect", "direct": False, "indirect_spp": 1}, spp=1)
+    base = render(scaled(1.0), {"type": "sgreflect", "direct": False, "edge_spp": 1}, spp=1)
+    other = render(scaled(scale), {"type": "sgreflect", "direct": False, "edge_spp": 1}, spp=1)
     assert np.all(np.isfinite(other)) and base.sum() > 0
     assert relative_l1(other, base) < 0.02
 
@@ -207,7 +207,7 @@ def test_repeated_renders_keep_the_scene_spp():
     d = plane_and_panel(rough_conductor(0.2), res=16)
     d["sensor"]["sampler"]["sample_count"] = 32
     scene = mi.load_dict(d)
-    integ = mi.load_dict({"type": "sgreflect", "indirect_spp": 1})
+    integ = mi.load_dict({"type": "sgreflect", "edge_spp": 1})
     first = render(scene, integ, spp=0)
     second = render(scene, integ, spp=0)
     assert scene.sensors()[0].sampler().sample_count() == 32
