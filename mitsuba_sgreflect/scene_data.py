@@ -27,7 +27,7 @@ EFFECTS = ("diffuse_diffuse", "diffuse_glossy", "glossy_diffuse", "glossy_glossy
 #: diffuse reflectors and the sharpest glossy ones (alpha <= 0.1) at the two ends, linear in alpha.
 EXTENT_RATIO_DIFFUSE, EXTENT_RATIO_SHARP = 0.25, 0.05
 #: ... and as a fraction of the scene's bounding-box diagonal (receivers close to big triangles).
-EXTENT_RATIO_SCENE = 1.0 / 12.0
+EXTENT_RATIO_SCENE = 1.0 / 24.0
 #: ... but never below this fraction of the diagonal (triangles that touch a light).
 MIN_EXTENT_SCENE = 1.0 / 400.0
 
