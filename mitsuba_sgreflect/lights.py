@@ -62,7 +62,7 @@ def incident_light(scene, centroids, face_normals, vis_points, bulge, area_sampl
     shadow rays, which start `bulge` (N,) off the facet toward the light (see Triangles.bulge);
     visibility: 'raytrace' or 'none'.
     """
-    N, S = len(centroids), vis_points.shape[1]
+    N = len(centroids)
     rows = []
     for emitter in reflecting_emitters(scene):
         uv, delta = _emitter_samples(emitter, area_samples)

@@ -182,7 +182,6 @@ def sg_triangle_integral(a, b, c, axis, sharpness, pieces=3):
         c_min = dr.minimum(c_min, dr.select(ed["on_ac"], -ed["rho"], big))
     d_max = dr.select(q_in, 0.0, d_max)
     c_min = dr.select(mq_in, -1.0, c_min)
-    c_max = 1.0 - d_max
     span = dr.maximum((1.0 - c_min) - d_max, 0.0)
     lspan = lam * span
 

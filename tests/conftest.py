@@ -1,7 +1,5 @@
 """Shared test set-up: the llvm variant, the plugin, small scenes, and reference renders."""
 import numpy as np
-import pytest
-import drjit as dr
 import mitsuba as mi
 
 mi.set_variant("llvm_ad_rgb")

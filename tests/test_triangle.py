@@ -158,10 +158,10 @@ def random_cases(n, seed):
     dirs = []
     for k in range(3):
         ang = rad * np.sqrt(rng.uniform(0.15, 1.0, n))
-        phi = rng.uniform(0, 2 * np.pi, n) if k == 0 else phi0 + 2 * np.pi / 3 * k \
-            + rng.uniform(-0.8, 0.8, n)
-        if k == 0:
-            phi0 = phi
+        if k == 0:           # first vertex anywhere, the others about 120 degrees apart
+            phi = phi0 = rng.uniform(0, 2 * np.pi, n)
+        else:
+            phi = phi0 + 2 * np.pi / 3 * k + rng.uniform(-0.8, 0.8, n)
         dirs.append(_rotate_toward(d, ang, phi))
     nT = _rotate_toward(d, rng.uniform(0, 1.0, n), rng.uniform(0, 2 * np.pi, n))
     cosv = np.stack([np.einsum("ij,ij->i", nT, w) for w in dirs], 1)
