@@ -1,9 +1,10 @@
 """Energy correction of the single-SG microfacet lobes.
 
-One warped SG lobe (``sg.ndf_sg`` + ``sg.warp_ndf_lobe``) with its smooth factors pulled out does not
-reflect the same energy as the microfacet BRDF it stands for: a GGX lobe's long tails and the
-masking they meet near the horizon make the single-SG lobe reflect up to ~25 % too much at
-alpha = 0.3-0.5 (Beckmann: ~10 % too little at alpha = 0.5). This module tabulates, per
+The warped SG lobes of an NDF (``sg.ndf_lobes`` + ``sg.warp_ndf_lobe``) with their smooth factors
+pulled out do not reflect the same energy as the microfacet BRDF they stand for: the fit is not
+normalised exactly, the warp distorts the lobes at oblique angles, and masking is taken at the
+lobe centre (a single-SG GGX lobe reflected up to ~25 % too much at alpha = 0.3-0.5; Beckmann
+~10 % too little at alpha = 0.5). This module tabulates, per
 distribution, roughness alpha and cosine of the fixed direction, the ratio
 
     c = integral of f(i, o) (n.o) do over the hemisphere (Mitsuba's microfacet BRDF, F = 1)
@@ -59,10 +60,10 @@ def _ratios(alpha, cos_fixed, ggx, model):
     axis is its mirror direction; the integration runs over the other direction o.
     """
     name = 'ggx' if ggx else 'beckmann'
-    lam_d, mu_d = sg.ndf_sg(alpha, name)
+    lam_d, mu_d = sg.ndf_lobes(alpha, np.full(len(alpha), ggx))          # (E, 2) each
     s = np.sqrt(1 - cos_fixed ** 2)
-    lam_w = lam_d / (4 * cos_fixed)
-    local, wts = _lobe_frame_quadrature(lam_w)                     # (E, Q, 3), (E, Q)
+    lam_w = lam_d / (4 * cos_fixed[:, None])
+    local, wts = _lobe_frame_quadrature(lam_w.max(axis=1))         # (E, Q, 3), (E, Q)
     E, Q = wts.shape
     # rotate the lobe frame (+z) onto the axis (-s, 0, cos): x' = (cos, 0, s), y' = y
     o = np.stack([local[..., 0] * cos_fixed[:, None] - local[..., 2] * s[:, None], local[..., 1],
@@ -78,7 +79,8 @@ def _ratios(alpha, cos_fixed, ggx, model):
     g1 = lambda c: np.asarray(sg.smith_g1(mi.Float(c.ravel().astype(np.float32)), mi.Float(a), name).numpy(),
                               np.float64).reshape(E, Q)
     cz, cf = o[..., 2], np.broadcast_to(cos_fixed[:, None], (E, Q))
-    lobe = np.exp(-0.5 * lam_w[:, None] * np.sum((o - axis) ** 2, axis=-1)) * mu_d[:, None]
+    half_d2 = 0.5 * np.sum((o - axis) ** 2, axis=-1)
+    lobe = sum(np.exp(-lam_w[:, k, None] * half_d2) * mu_d[:, k, None] for k in range(lam_w.shape[1]))
     if model == REFLECTOR:   # radiance times cos_o per unit irradiance: f cos_i cos_o vs mu G1(i)^2/(4 cos_i) lobe cos_o
         exact = DG / 4.0
         approx = lobe * g1(cf) ** 2 / (4 * cf) * cz

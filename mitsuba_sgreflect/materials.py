@@ -10,7 +10,7 @@ with T(c) = 1 - F(c; diffuse_eta, 0) when diffuse_eta > 0 (plastics) and T = 1 o
 unpolarised Fresnel of ``sg.fresnel_complex``, D_alpha the normalised Beckmann or GGX NDF and G1
 ``sg.smith_g1``. ``f`` is zero unless i.n > 0 and o.n > 0; for ``twosided`` materials both cosines
 are taken as |.| when both directions lie below the surface (Mitsuba's twosided flips the frame).
-The integrator replaces D_alpha by the SG of ``sg.ndf_sg(alpha, distribution)``.
+The integrator replaces D_alpha by the sum of SGs of ``sg.ndf_lobes(alpha, ggx)``.
 
 ``material_from_bsdf`` never raises: anything it cannot represent exactly is approximated, and the
 approximation is described in ``SGMaterial.approximation`` ('' when the mapping is the method's
@@ -307,10 +307,13 @@ def material_from_bsdf(bsdf) -> SGMaterial:
 
 def material_table(materials):
     """Stack SGMaterials into float32 arrays for upload: 'diffuse', 'specular', 'eta', 'k' (N, 3);
-    'alpha', 'diffuse_eta', 'ggx' (0/1), 'twosided' (0/1) (N,)."""
+    'alpha', 'diffuse_eta', 'ggx' (0/1), 'twosided' (0/1) (N,); the NDF's SG lobes
+    'ndf_sharpness', 'ndf_amplitude' (N, 2) (``sg.ndf_lobes``)."""
     vec = lambda key: np.asarray([getattr(m, key) for m in materials], dtype=np.float32).reshape(-1, 3)
     scal = lambda vals: np.asarray(vals, dtype=np.float32).reshape(-1)
+    lam, mu = sg.ndf_lobes([m.alpha for m in materials], [m.distribution == "ggx" for m in materials])
     return {
+        "ndf_sharpness": lam.astype(np.float32), "ndf_amplitude": mu.astype(np.float32),
         "diffuse": vec("diffuse"), "specular": vec("specular"), "eta": vec("eta"), "k": vec("k"),
         "alpha": scal([m.alpha for m in materials]),
         "ggx": scal([m.distribution == "ggx" for m in materials]),

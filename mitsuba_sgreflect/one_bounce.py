@@ -9,7 +9,8 @@ as the spherical triangle Omega_T, with omega* the direction in which the smooth
   glossy  -> diffuse  A k_d/pi T(n.omega*) T(n.o) max(0, n.omega*) S_T(-i_r, lambda_r)
   glossy  -> glossy   A H(omega*) mu S_T(p, lambda),  (p, lambda, log mu) = product of the two lobes
 
-with the receiver's glossy lobe p_x = reflect(o, n), lambda_x = lambda_D / (4 n.o), its smooth factor
+with the receiver's glossy lobes p_x = reflect(o, n), lambda_x = lambda_D / (4 n.o) (one per NDF
+lobe, ``sg.ndf_lobes``; their terms are summed), the smooth factor
 H(w) = k_s mu_D c F(w.h) G1(n.w) G1(n.o) / (4 n.o) (c: ``lobe_energy``), and S_T the SG integral over Omega_T
 (``triangle.sg_triangle_integral``, Float64). Reflectors are looped over in symbolic Dr.Jit loops,
 one loop for the diffusely lit triangles and one for the glossy lobes; the terms a scene lacks are
@@ -28,7 +29,10 @@ COS_EPS = 1e-4
 
 @dataclass
 class Receiver:
-    """The receiver's material at each lane, as SG lobe and smooth factors (world space)."""
+    """The receiver's material at each lane, as SG lobes and smooth factors (world space).
+
+    lobe_sharpness, lobe_amplitude: one entry per NDF lobe (``sg.ndf_lobes``; GGX has two),
+    all around lobe_axis; an amplitude of 0 marks an unused lobe."""
     p: mi.Point3f
     n: mi.Vector3f
     o: mi.Vector3f
@@ -41,8 +45,8 @@ class Receiver:
     k: mi.Color3f
     diffuse_eta: mi.Float
     lobe_axis: mi.Vector3f
-    lobe_sharpness: mi.Float
-    lobe_amplitude: mi.Float
+    lobe_sharpness: list
+    lobe_amplitude: list
 
     def smith_g1(self, cos_theta):
         return dr.select(self.ggx, sg.smith_g1(cos_theta, self.alpha, 'ggx'),
@@ -54,12 +58,13 @@ class Receiver:
             * transmission(self.cos_o, self.diffuse_eta)
 
     def glossy_factor(self, w):
-        """H(w) = k_s mu_D F G1 G1 / (4 n.o): the glossy BRDF times n.w, over its SG lobe."""
+        """H(w) / mu = k_s F G1 G1 / (4 n.o): the glossy BRDF times n.w over its SG lobes,
+        without the lobes' amplitudes mu."""
         cos_w = dr.dot(self.n, w)
         h = dr.normalize(w + self.o)
         F = sg.fresnel_complex(dr.clip(dr.dot(w, h), 0.0, 1.0), self.eta, self.k)
         G = self.smith_g1(dr.maximum(cos_w, COS_EPS)) * self.smith_g1(self.cos_o)
-        H = self.specular * F * (self.lobe_amplitude * G / (4.0 * dr.maximum(self.cos_o, COS_EPS)))
+        H = self.specular * F * (G / (4.0 * dr.maximum(self.cos_o, COS_EPS)))
         return dr.select(cos_w > 0, H, 0.0)
 
 
@@ -76,13 +81,17 @@ def receiver(si, buffers, active):
     cos_o = dr.select(flip, -cos_o, cos_o)
     alpha = dr.maximum(g1('alpha'), 1e-4)
     ggx = g1('ggx') > 0
-    lam_b, mu_b = sg.ndf_sg(alpha, 'beckmann')
-    lam_g, mu_g = sg.ndf_sg(alpha, 'ggx')
-    axis, lam = sg.warp_ndf_lobe(o, n, dr.select(ggx, lam_g, lam_b))
-    amplitude = dr.select(ggx, mu_g, mu_b) * lobe_energy.correction(lobe_energy.RECEIVER, alpha, cos_o, ggx)
+    lam_d = dr.gather(mi.Vector2f, buffers['mat_ndf_sharpness'], key, active)
+    mu_d = dr.gather(mi.Vector2f, buffers['mat_ndf_amplitude'], key, active)
+    correction = lobe_energy.correction(lobe_energy.RECEIVER, alpha, cos_o, ggx)
+    lams, mus = [], []
+    for k in range(2):
+        axis, lam = sg.warp_ndf_lobe(o, n, lam_d[k])
+        lams.append(lam)
+        mus.append(mu_d[k] * correction)
     return Receiver(p=si.p, n=n, o=o, cos_o=cos_o, diffuse=g3('diffuse'), specular=g3('specular'),
                     alpha=alpha, ggx=ggx, eta=g3('eta'), k=g3('k'), diffuse_eta=g1('diffuse_eta'),
-                    lobe_axis=axis, lobe_sharpness=lam, lobe_amplitude=amplitude), \
+                    lobe_axis=axis, lobe_sharpness=lams, lobe_amplitude=mus), \
         active & (cos_o > 0)
 
 
@@ -196,17 +205,18 @@ def indirect(scene, si, data, rec, active, pieces, visibility):
             Ld *= transmission(dr.abs(dr.dot(T.normal, T.w)), dr.gather(mi.Float, b['tri_diffuse_eta'], i, active))
             on = active & T.off_plane & dr.any(Ld > 0)
             dd = on & has_diffuse if fx['diffuse_diffuse'] else mi.Bool(False)
-            dg = on & has_glossy & _may_reach(T, rec.lobe_axis, rec.lobe_sharpness) \
-                if fx['diffuse_glossy'] else mi.Bool(False)
-            seen = _visible(scene, si, T, visibility, dd | dg)
+            dg = [on & has_glossy & (mu > 0) & _may_reach(T, rec.lobe_axis, lam) if fx['diffuse_glossy']
+                  else mi.Bool(False) for lam, mu in zip(rec.lobe_sharpness, rec.lobe_amplitude)]
+            seen = _visible(scene, si, T, visibility, dd | dg[0] | dg[1])
             term = mi.Color3f(0.0)
             if fx['diffuse_diffuse']:
                 gamma = mi.Vector3f(triangle.vector_irradiance(*T.a))
                 term += dr.select(dd, rec.diffuse_factor(T.w) * dr.maximum(dr.dot(rec.n, gamma), 0.0), 0.0)
             if fx['diffuse_glossy']:
-                w = _peak_direction(T, rec.lobe_axis, rec.lobe_sharpness)
-                term += rec.glossy_factor(w) * _sg_integral(T, rec.lobe_axis, rec.lobe_sharpness, pieces,
-                                                            dg & (seen > 0))
+                for lam, mu, on_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, dg):
+                    w = _peak_direction(T, rec.lobe_axis, lam)
+                    S = _sg_integral(T, rec.lobe_axis, lam, pieces, on_k & (seen > 0))
+                    term += rec.glossy_factor(w) * (mu * S)
             return i + 1, acc + Ld * term * seen
         _, L = dr.while_loop((mi.UInt32(0), L), lambda i, acc: active & (i < data.n_triangles), body,
                              labels=('i', 'L'), label='sgreflect_diffuse_reflectors')
@@ -220,25 +230,26 @@ def indirect(scene, si, data, rec, active, pieces, visibility):
             lam = dr.gather(mi.Float, b['lobe_sharpness'], j, on)
             A = dr.gather(mi.Color3f, b['lobe_amplitude'], j, on)
             gd = on & has_diffuse & _may_reach(T, axis, lam) if fx['glossy_diffuse'] else mi.Bool(False)
+            gg = [mi.Bool(False)] * 2
             if fx['glossy_glossy']:
-                p, lam_p, log_mu = sg.sg_product(axis, lam, rec.lobe_axis, rec.lobe_sharpness)
-                gg = on & has_glossy & _may_reach(T, p, lam_p, log_mu)
-            else:
-                gg = mi.Bool(False)
-            seen = _visible(scene, si, T, visibility, gd | gg)
+                for k, (lam_x, mu) in enumerate(zip(rec.lobe_sharpness, rec.lobe_amplitude)):
+                    p, lam_p, log_mu = sg.sg_product(axis, lam, rec.lobe_axis, lam_x)
+                    gg[k] = on & has_glossy & (mu > 0) & _may_reach(T, p, lam_p, log_mu)
+            seen = _visible(scene, si, T, visibility, gd | gg[0] | gg[1])
             term = mi.Color3f(0.0)
             if fx['glossy_diffuse']:
                 S = _sg_integral(T, axis, lam, pieces, gd & (seen > 0))
                 w = _peak_direction(T, axis, lam)
                 term += rec.diffuse_factor(w) * (dr.maximum(dr.dot(rec.n, w), 0.0) * S)
             if fx['glossy_glossy']:
-                # the product lobe in Float64: its sharpness and log-amplitude come from
-                # differences of large numbers (ALGORITHM.md §2.2)
-                p, lam_p, log_mu = sg.sg_product(mi.Vector3d(axis), mi.Float64(lam),
-                                                 mi.Vector3d(rec.lobe_axis), mi.Float64(rec.lobe_sharpness))
-                S = _sg_integral(T, p, lam_p, pieces, gg & (seen > 0))
-                w = _peak_direction(T, mi.Vector3f(p), mi.Float(lam_p))
-                term += rec.glossy_factor(w) * (S * mi.Float(dr.exp(log_mu)))
+                for lam_x, mu, on_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gg):
+                    # the product lobe in Float64: its sharpness and log-amplitude come from
+                    # differences of large numbers (ALGORITHM.md §2.2)
+                    p, lam_p, log_mu = sg.sg_product(mi.Vector3d(axis), mi.Float64(lam),
+                                                     mi.Vector3d(rec.lobe_axis), mi.Float64(lam_x))
+                    S = _sg_integral(T, p, lam_p, pieces, on_k & (seen > 0))
+                    w = _peak_direction(T, mi.Vector3f(p), mi.Float(lam_p))
+                    term += rec.glossy_factor(w) * (mu * S * mi.Float(dr.exp(log_mu)))
             return j + 1, acc + A * term * seen
         _, L = dr.while_loop((mi.UInt32(0), L), lambda j, acc: active & (j < data.n_lobes), body,
                              labels=('j', 'L'), label='sgreflect_glossy_lobes')

@@ -5,7 +5,8 @@ the centroid), E_k the irradiance on a plane facing the sample (visibility inclu
 shading normal at the centroid (flipped for two-sided materials lit from behind):
 
 - diffuse: L_d(r) = k_d/pi T(n.i) T(n.r) sum_k E_k (n.i), T = Fresnel transmission of plastics;
-- glossy: one lobe per sample, L_s(r) = A exp(lambda_r (r.i_r - 1)) with i_r = reflect(i, n),
+- glossy: one lobe per sample and NDF lobe (GGX: two, ``sg.ndf_lobes``),
+  L_s(r) = A exp(lambda_r (r.i_r - 1)) with i_r = reflect(i, n),
   lambda_w = lambda_D / (4 n.i), lambda_r = lambda_l lambda_w / (lambda_l + lambda_w) for an SG light
   of sharpness lambda_l (point lights: lambda_r = lambda_w), and
   A = E_k lambda_l/(lambda_l + lambda_w) k_s mu_D F(n.i) G1(n.i)^2 / (4 n.i) c, with c the energy
@@ -81,24 +82,24 @@ def reflected_light(face_normals, shading_normals, tri_material, incident, table
     diffuse = np.zeros((N, 2, 3))
     np.add.at(diffuse, (t, (sign < 0).astype(np.int64)), Ld)
 
-    # Glossy lobes.
+    # Glossy lobes: one per light sample and SG lobe of the material's NDF.
     g = table['specular'][m].max(axis=1) > 0
     t, m, i, n, cos_i, sign, E, inv_l = (a[g] for a in (t, m, i, n, cos_i, sign, E, inv_l))
-    if len(t):
-        amp, axis, lam = _glossy_lobes(i, n, cos_i, E, inv_l, table, m)
-        keep = (amp.max(axis=1) > 0) & np.isfinite(amp).all(axis=1) & np.isfinite(lam)
-    else:
-        amp, axis, lam, keep = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool)
+    rows = [_glossy_lobes(i, n, cos_i, E, inv_l, table, m, k) for k in range(table['ndf_sharpness'].shape[1])]
+    amp, axis, lam = (np.concatenate([r[f] for r in rows]) for f in range(3))
+    t, sign = np.tile(t, len(rows)), np.tile(sign, len(rows))
+    keep = (amp.max(axis=1) > 0) & np.isfinite(amp).all(axis=1) & np.isfinite(lam)
     return ReflectedLight(diffuse, t[keep], sign[keep], axis[keep], lam[keep], amp[keep])
 
 
-def _glossy_lobes(i, n, cos_i, E, inv_l, table, m):
+def _glossy_lobes(i, n, cos_i, E, inv_l, table, m, k):
+    """Amplitude (M, 3), axis (M, 3) and sharpness (M,) of the reflection of NDF lobe k."""
+    if not len(m):
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
     alpha = _f(table['alpha'][m])
     ggx = mi.Bool(table['ggx'][m] > 0)
     c = _f(np.maximum(cos_i, COS_EPS))
-    lam_b, mu_b = sg.ndf_sg(alpha, 'beckmann')
-    lam_g, mu_g = sg.ndf_sg(alpha, 'ggx')
-    lam_d, mu_d = dr.select(ggx, lam_g, lam_b), dr.select(ggx, mu_g, mu_b)
+    lam_d, mu_d = _f(table['ndf_sharpness'][m, k]), _f(table['ndf_amplitude'][m, k])
     G1 = dr.select(ggx, sg.smith_g1(c, alpha, 'ggx'), sg.smith_g1(c, alpha, 'beckmann'))
     F = sg.fresnel_complex(c, mi.Color3f(*table['eta'][m].T.astype(np.float32)),
                            mi.Color3f(*table['k'][m].T.astype(np.float32)))

@@ -2,7 +2,7 @@
 
 Two versions of the material's BRDF are compared with Mitsuba:
 - "form": the BRDF the integrator assumes (materials module docstring) with the exact NDF D_alpha;
-- "lobe": the same with D_alpha replaced by the warped SG of sg.ndf_sg (what the integrator renders;
+- "lobe": the same with D_alpha replaced by the warped SGs of sg.ndf_lobes (what the integrator renders;
   Fresnel and masking evaluated at the actual directions).
 All values are f(i, o) * cos(o) in Mitsuba's local frame (normal +z, directions pointing away).
 """
@@ -77,9 +77,11 @@ def implied_fcos(m: SGMaterial, wi, wo, lobe=False, parts=("diffuse", "glossy"))
         g = (sg.smith_g1(mi.Float(ci_s), mi.Float(m.alpha), m.distribution).numpy()
              * sg.smith_g1(mi.Float(co_s), mi.Float(m.alpha), m.distribution).numpy())
         if lobe:
-            lam, mu = sg.ndf_sg(m.alpha, m.distribution)
-            axis, lam_w = sg.warp_ndf_lobe(V(wi), mi.Vector3f(0, 0, 1), mi.Float(lam))
-            d = mu * sg.sg_eval(V(wo), axis, lam_w).numpy()
+            lams, mus = sg.ndf_lobes([m.alpha], [m.distribution == "ggx"])
+            d = 0.0
+            for lam, mu in zip(lams[0], mus[0]):
+                axis, lam_w = sg.warp_ndf_lobe(V(wi), mi.Vector3f(0, 0, 1), mi.Float(lam))
+                d = d + mu * sg.sg_eval(V(wo), axis, lam_w).numpy()
         else:
             d = ndf(np.clip(h[:, 2], 1e-8, 1.0), m.alpha, m.distribution)
         out += m.specular[None, :] * fres * (d * g / (4.0 * ci_s))[:, None]
@@ -170,7 +172,7 @@ def test_roughconductor(dist, alpha):
     m = material_from_bsdf(bsdf)
     assert m.approximation == "" and m.distribution == dist and np.isclose(m.alpha, alpha)
     assert np.allclose(m.specular, [0.9, 0.8, 0.7], atol=1e-6) and np.all(m.diffuse == 0)
-    lam, _ = sg.ndf_sg(alpha, dist)
+    lam = sg.ndf_lobes([alpha], [dist == "ggx"])[0][0, 0]      # the sharpest lobe sets the width
     for t in THETA_I[:3]:
         wi = unit(t)
         wo = hemisphere(2000)
@@ -179,7 +181,10 @@ def test_roughconductor(dist, alpha):
         assert np.all(rel(implied_fcos(m, wi, wo), ref)[big] < 2e-4)        # the form is exact
         # SG lobe: exact at the peak; near it (half a lobe width off) within the stated tolerance
         peak = np.array([[-wi[0], -wi[1], wi[2]]])
-        assert np.all(rel(implied_fcos(m, wi, peak, lobe=True), mitsuba_fcos(bsdf, wi, peak)) < 1e-4)
+        # Beckmann's single lobe is exact at the peak; GGX's two least-squares lobes trade a few
+        # per cent there for the shape (their L2 error is ~3 %, one lobe's 24-28 %: test_sg)
+        peak_tol = 1e-4 if dist == "beckmann" else 0.05
+        assert np.all(rel(implied_fcos(m, wi, peak, lobe=True), mitsuba_fcos(bsdf, wi, peak)) < peak_tol)
         width = 1.0 / math.sqrt(lam / (4 * math.cos(t)))
         near = np.array([unit(t + s * 0.5 * width, math.pi) if k == 0 else
                          (lambda d: d / np.linalg.norm(d))(peak[0] + s * 0.5 * width * np.array([0, 1.0, 0]))
@@ -341,7 +346,10 @@ def test_material_table():
                                                    {"type": "roughconductor", "distribution": "ggx"},
                                                    {"type": "twosided", "bsdf": {"type": "plastic"}})]
     tab = material_table(mats)
-    assert set(tab) == {"diffuse", "specular", "alpha", "ggx", "eta", "k", "diffuse_eta", "twosided"}
+    assert set(tab) == {"diffuse", "specular", "alpha", "ggx", "eta", "k", "diffuse_eta", "twosided",
+                        "ndf_sharpness", "ndf_amplitude"}
+    assert tab["ndf_sharpness"].shape == tab["ndf_amplitude"].shape == (3, 2)
+    assert tab["ndf_amplitude"][0, 1] == 0 and tab["ndf_amplitude"][1, 1] > 0     # Beckmann 1 lobe, GGX 2
     assert all(v.dtype == np.float32 for v in tab.values())
     for key in ("diffuse", "specular", "eta", "k"):
         assert tab[key].shape == (3, 3)

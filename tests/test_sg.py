@@ -184,25 +184,33 @@ def test_symbolic_loop():
 # ----------------------------------------------------------------------------- BRDF fits, warp
 
 ALPHAS = [0.05, 0.1, 0.3, 0.5, 0.8]
-NORMALISATION = {"beckmann": [0.999, 0.995, 0.955, 0.875, 0.694],
-                 "ggx": [1.001, 1.005, 1.045, 1.112, 1.110]}
+
+
+def _ndf(c, a, dist):
+    """Exact normalised NDF D(h) at cos(theta_h) = c."""
+    t2 = (1 - c * c) / (c * c)
+    if dist == "beckmann":
+        return np.exp(-t2 / (a * a)) / (math.pi * a * a * c ** 4)
+    return a * a / (math.pi * (c * c * (a * a - 1) + 1) ** 2)
 
 
 @pytest.mark.parametrize("dist", ["beckmann", "ggx"])
-def test_ndf_sg_normalisation(dist):
-    """int SG(h) (n.h) dh over the hemisphere, against the values documented in sg.ndf_sg."""
-    for a, expected in zip(ALPHAS, NORMALISATION[dist]):
-        lam, mu = sg.ndf_sg(a, dist)
-        norm = zonal_integral(lambda c: np.where(c > 0, mu * np.exp(lam * (c - 1.0)) * c, 0.0), lam)
-        assert abs(norm - expected) < 1.5e-3, (dist, a, norm)
-    # the same fit on Dr.Jit arrays, numpy arrays with 0/1 flags and Python floats
-    a = np.array(ALPHAS)
-    lam_np, mu_np = sg.ndf_sg(a, np.full(len(a), 1.0 if dist == "ggx" else 0.0))
-    lam_dr, mu_dr = sg.ndf_sg(mi.Float(a), dist)
-    assert np.allclose(lam_dr.numpy(), lam_np, rtol=1e-6) and np.allclose(mu_dr.numpy(), mu_np, rtol=1e-6)
-    assert np.allclose(mu_np, 1 / (math.pi * a * a))
-    assert np.allclose(lam_np, 2 / a ** 2 - (2.0 if dist == "ggx" else 0.0))
-    assert sg.ndf_sg(1.5, "ggx")[0] == 0.0                       # clamped
+def test_ndf_lobes_fit_the_ndf(dist):
+    """The SG lobes' sum against the exact NDF: shape (energy-weighted relative L2) and
+    normalisation int D (n.h) dh = 1, by quadrature in theta."""
+    lam, mu = sg.ndf_lobes(ALPHAS, np.full(len(ALPHAS), dist == "ggx"))
+    th = np.linspace(0, math.pi / 2, 20001)[1:]
+    c, w = np.cos(th), np.sin(th) * np.cos(th) * (th[1] - th[0]) * 2 * math.pi
+    for a, l, m in zip(ALPHAS, lam, mu):
+        fit = (m[:, None] * np.exp(l[:, None] * (c - 1))).sum(axis=0)
+        d = _ndf(c, a, dist)
+        l2 = math.sqrt(np.sum(w * (fit - d) ** 2) / np.sum(w * d * d))
+        norm = np.sum(w * fit)
+        if dist == "ggx":       # two lobes: the single lobe's 24-28 % shape error is gone
+            assert l2 < 0.05 and abs(norm - 1) < 0.09, (a, l2, norm)
+        else:                   # one lobe, 2/alpha^2 and 1/(pi alpha^2): good while alpha is small
+            assert m[1] == 0 and np.isclose(l[0], 2 / a ** 2) and np.isclose(m[0], 1 / (math.pi * a * a))
+            assert (l2 < 0.1 and abs(norm - 1) < 0.05) or a > 0.4, (a, l2, norm)
 
 
 def test_warp_matches_ndf_near_peak():
