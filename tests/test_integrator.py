@@ -1,4 +1,6 @@
 """The sgreflect plugin against Mitsuba's own integrators, and its handling of bad input."""
+import logging
+
 import numpy as np
 import pytest
 import mitsuba as mi
@@ -50,6 +52,7 @@ CASES = {
     "glossy_panel": (rough_conductor(0.2), None, "rectangle"),
     "ggx_triangle": (rough_conductor(0.15, "ggx"), None, "triangle"),
     "rough_ggx_panel_spot": (rough_conductor(0.4, "ggx", "Au"), LIGHTS["spot"], "rectangle"),
+    "diffuse_panel_directional": (diffuse([0.3, 0.7, 0.4]), LIGHTS["directional"], "rectangle"),
     "plastic_panel_area_light": ({"type": "roughplastic", "alpha": 0.2,
                                   "diffuse_reflectance": {"type": "rgb", "value": [0.2, 0.4, 0.7]}},
                                  LIGHTS["area"], "rectangle"),
@@ -212,3 +215,29 @@ def test_repeated_renders_keep_the_scene_spp():
     second = render(scene, integ, spp=0)
     assert scene.sensors()[0].sampler().sample_count() == 32
     assert np.array_equal(first, second)     # same seed, same spp: the same image
+
+
+def test_edge_supersampling_reduces_silhouette_error():
+    scene = mi.load_dict(plane_and_panel(rough_conductor(0.15, "ggx"), res=24))
+    ref = indirect_reference(scene, spp=1024, passes=2)
+    err = {k: relative_l1(render(scene, {"type": "sgreflect", "direct": False, "edge_spp": k}, spp=1), ref)
+           for k in (1, 16)}
+    print(f"indirect relative L1: edge_spp=1 {err[1]:.3f}, edge_spp=16 {err[16]:.3f}")
+    assert err[16] < 0.9 * err[1]
+
+
+def test_environment_light_is_direct_only_and_reported():
+    d = plane_and_panel(rough_conductor(0.2), res=16)
+    d["env"] = {"type": "constant", "radiance": {"type": "rgb", "value": 0.3}}
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logging.getLogger("sgreflect").addHandler(handler)
+    try:
+        with_env = render(d, {"type": "sgreflect", "direct": False}, spp=1)
+    finally:
+        logging.getLogger("sgreflect").removeHandler(handler)
+    assert any("environment light" in r.getMessage() and r.levelno == logging.WARNING for r in records)
+    del d["env"]
+    without = render(d, {"type": "sgreflect", "direct": False}, spp=1)
+    assert np.all(np.isfinite(with_env)) and np.allclose(with_env, without, atol=1e-6)
