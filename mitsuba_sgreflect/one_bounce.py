@@ -84,11 +84,9 @@ def receiver(si, buffers, active):
     lam_d = dr.gather(mi.Vector2f, buffers['mat_ndf_sharpness'], key, active)
     mu_d = dr.gather(mi.Vector2f, buffers['mat_ndf_amplitude'], key, active)
     correction = lobe_energy.correction(lobe_energy.RECEIVER, alpha, cos_o, ggx)
-    lams, mus = [], []
-    for k in range(2):
-        axis, lam = sg.warp_ndf_lobe(o, n, lam_d[k])
-        lams.append(lam)
-        mus.append(mu_d[k] * correction)
+    axis = sg.reflect(o, n)                       # the warped lobes share their axis
+    lams = [sg.warp_ndf_lobe(o, n, lam_d[k])[1] for k in range(2)]
+    mus = [mu_d[k] * correction for k in range(2)]
     return Receiver(p=si.p, n=n, o=o, cos_o=cos_o, diffuse=g3('diffuse'), specular=g3('specular'),
                     alpha=alpha, ggx=ggx, eta=g3('eta'), k=g3('k'), diffuse_eta=g1('diffuse_eta'),
                     lobe_axis=axis, lobe_sharpness=lams, lobe_amplitude=mus), \
