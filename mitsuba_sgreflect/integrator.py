@@ -125,8 +125,9 @@ def make_integrator_class():
              points per triangle) or ``none``. (Default: raytrace)
          * - receiver_visibility
            - |string|
-           - Reflector -> receiver visibility: ``raytrace`` (a shadow ray to each reflector
-             triangle's centroid) or ``none``. (Default: raytrace)
+           - Reflector -> receiver visibility: ``raytrace`` (the fraction of 4 shadow rays,
+             toward each reflector triangle's centroid and vertices, that arrive) or ``none``.
+             (Default: raytrace)
          * - vsm_samples
            - |int|
            - Points per reflector triangle at which light visibility is tested. (Default: 16)
