@@ -161,7 +161,7 @@ def make_integrator_class():
             self._scene = None
             self._fingerprint = None
             self.data = None
-            self._pass = "all"
+            self._indirect_in_sample = True    # False while render() runs the direct pass alone
             self._in_base_render = False
             for name in ("cut_error", "max_cut", "tree_threshold", "vsm_resolution", "vpl_count",
                          "ism_resolution"):
@@ -198,7 +198,7 @@ def make_integrator_class():
             # Indirect light: indirect_pass (pixel centres, supersampled edges). Without
             # `develop` (no image to add to), both go through sample() per Monte Carlo sample.
             single = not develop or not self.opts["indirect"]
-            self._pass = "all" if single else "direct"
+            self._indirect_in_sample = single
             img = None
             if single or self.opts["direct"]:
                 try:
@@ -206,10 +206,10 @@ def make_integrator_class():
                     img = mi.SamplingIntegrator.render(self, scene, sensor, seed, spp, develop, evaluate)
                 finally:
                     self._in_base_render = False
-                    self._pass = "all"
+                    self._indirect_in_sample = True
             if single:
                 return img
-            ind = indirect_pass.render(lambda ray: self._shade_indirect(scene, ray), sensor,
+            ind = indirect_pass.render(lambda ray: self._shade_indirect(scene, ray)[:3], sensor,
                                        self.opts["edge_spp"])
             if img is None:
                 return mi.TensorXf(ind)
@@ -218,32 +218,26 @@ def make_integrator_class():
             full[..., :3] = ind                 # film channels beyond RGB (alpha, ...) get nothing
             return img + mi.TensorXf(full)
 
-        def _shade_indirect(self, scene, ray):
-            """Indirect radiance, shape id and normal of the first hit of each ray (indirect_pass)."""
-            si = scene.ray_intersect(ray)
-            valid = si.is_valid()
-            rec, on = one_bounce.receiver(si, self.data.buffers, mi.Bool(valid))
+        def _shade_indirect(self, scene, ray, active=True):
+            """Indirect radiance, shape id, normal and validity of the first hit of each ray."""
+            si = scene.ray_intersect(ray, active)
+            valid = mi.Bool(active) & si.is_valid()
+            rec, on = one_bounce.receiver(si, self.data.buffers, valid)
             L = one_bounce.indirect(scene, si, self.data, rec, on, self.opts["pieces"],
                                     self.opts["receiver_visibility"])
             shape = dr.select(valid, dr.reinterpret_array(mi.UInt32, si.shape), 0xFFFFFFFF)
-            return dr.select(dr.isfinite(L), L, 0.0), shape, dr.select(valid, si.n, 0.0)
+            return dr.select(dr.isfinite(L), L, 0.0), shape, dr.select(valid, si.n, 0.0), valid
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
-            do_direct = self.opts["direct"]
-            do_indirect = self.opts["indirect"] and self._pass == "all"
             L = mi.Spectrum(0.0)
             valid = mi.Bool(active)
-            if do_direct:
+            if self.opts["direct"]:
                 L, valid, _ = self.direct_integrator.sample(scene, sampler, ray, medium, active)
-            if do_indirect:
-                si = scene.ray_intersect(ray, active)
-                on = mi.Bool(active) & si.is_valid()
-                rec, on = one_bounce.receiver(si, self.data.buffers, on)
-                Li = one_bounce.indirect(scene, si, self.data, rec, on, self.opts["pieces"],
-                                         self.opts["receiver_visibility"])
-                L += dr.select(dr.isfinite(Li), Li, 0.0)
-                if not do_direct:
-                    valid = si.is_valid()
+            if self.opts["indirect"] and self._indirect_in_sample:
+                Li, _, _, hit = self._shade_indirect(scene, ray, active)
+                L += Li
+                if not self.opts["direct"]:
+                    valid = hit
             return L, valid, []
 
         def aov_names(self):

@@ -55,6 +55,16 @@ def _emitter_samples(emitter, area_samples):
     return np.stack([u.ravel(), v.ravel()], axis=1), delta
 
 
+def sample_emitter(emitter, points, normals, uv):
+    """``Emitter.sample_direction`` from every point (N, 3) with normal (N, 3) for every 2-D
+    sample value of uv (K, 2): (DirectionSample3f, spectrum), N*K lanes, point-major."""
+    N, K = len(points), len(uv)
+    it = dr.zeros(mi.Interaction3f, N * K)
+    it.p = mi.Point3f(*np.repeat(points, K, axis=0).T.astype(np.float32))
+    it.n = mi.Normal3f(*np.repeat(normals, K, axis=0).T.astype(np.float32))
+    return emitter.sample_direction(it, mi.Point2f(*np.tile(uv, (N, 1)).T.astype(np.float32)))
+
+
 def incident_light(scene, centroids, face_normals, vis_points, bulge, area_samples, visibility):
     """Light at each triangle from every reflecting emitter.
 
@@ -68,11 +78,7 @@ def incident_light(scene, centroids, face_normals, vis_points, bulge, area_sampl
         uv, delta = _emitter_samples(emitter, area_samples)
         K = len(uv)
         tri = np.repeat(np.arange(N), K)
-        it = dr.zeros(mi.Interaction3f, N * K)
-        it.p = mi.Point3f(*np.repeat(centroids, K, axis=0).T.astype(np.float32))
-        it.n = mi.Normal3f(*np.repeat(face_normals, K, axis=0).T.astype(np.float32))
-        u = mi.Point2f(*np.tile(uv, (N, 1)).T.astype(np.float32))
-        ds, spec = emitter.sample_direction(it, u)
+        ds, spec = sample_emitter(emitter, centroids, face_normals, uv)
         d, target = _rows(ds.d, N * K), _rows(ds.p, N * K)
         E = _rows(spec, N * K) / K
         if delta:
@@ -132,10 +138,7 @@ def facing_any_light(scene, tris, twosided):
     for emitter in reflecting_emitters(scene):
         uv, _ = _emitter_samples(emitter, 4)
         K = len(uv)
-        it = dr.zeros(mi.Interaction3f, len(P) * K)
-        it.p = mi.Point3f(*np.repeat(P, K, axis=0).T.astype(np.float32))
-        it.n = mi.Normal3f(*np.repeat(M, K, axis=0).T.astype(np.float32))
-        ds, spec = emitter.sample_direction(it, mi.Point2f(*np.tile(uv, (len(P), 1)).T.astype(np.float32)))
+        ds, spec = sample_emitter(emitter, P, M, uv)
         E = _rows(spec, len(P) * K).max(axis=1)
         cos = np.einsum('ij,ij->i', _rows(ds.d, len(P) * K), np.repeat(M, K, axis=0))
         ok = (E > 0) & ((cos > 0) | np.repeat(np.repeat(twosided, 4), K))

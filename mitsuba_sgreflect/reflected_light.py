@@ -43,10 +43,6 @@ def _f(x):
     return mi.Float(np.asarray(x, np.float32))
 
 
-def _v(x):
-    return mi.Vector3f(*np.asarray(x, np.float32).T)
-
-
 def _np(x):
     a = np.asarray(x.numpy(), np.float64)
     return a.T if a.ndim == 2 else a

@@ -188,10 +188,8 @@ def _light_distance(scene, centroids, emitters):
             lo, hi = np.array(bb.min, np.float64), np.array(bb.max, np.float64)
             d = np.minimum(d, np.linalg.norm(centroids - np.clip(centroids, lo, hi), axis=1))
         else:
-            it = dr.zeros(mi.Interaction3f, len(centroids))
-            it.p = mi.Point3f(*centroids.T.astype(np.float32))
-            ds, _ = e.sample_direction(it, mi.Point2f(0.5, 0.5))
-            d = np.minimum(d, np.asarray(ds.dist.numpy(), np.float64))
+            ds, _ = lights.sample_emitter(e, centroids, np.zeros_like(centroids), np.array([[0.5, 0.5]]))
+            d = np.minimum(d, np.broadcast_to(np.asarray(ds.dist.numpy(), np.float64), (len(centroids),)))
     return d
 
 

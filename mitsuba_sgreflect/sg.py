@@ -40,11 +40,6 @@ def _ggx_weight(distribution):
     return distribution
 
 
-def _max(x, y):
-    """max(x, y) written with abs() only, so it works on numpy, Python floats and Dr.Jit arrays."""
-    return 0.5 * (x + y + abs(x - y))
-
-
 def phi1(z):
     """phi1(z) = expm1(z)/z with phi1(0) = 1, accurate for all z (series for |z| < 0.35)."""
     small = dr.abs(z) < _SERIES_RADIUS
