@@ -16,15 +16,28 @@ import mitsuba as mi
 CREASE_COS = 0.9
 
 
+def _rays(sensor, px, py, size):
+    """Camera rays (and their weights) through film positions (px, py) in pixels."""
+    pos = mi.Point2f(mi.Float(px.astype(np.float32)) / size[0], mi.Float(py.astype(np.float32)) / size[1])
+    return sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
+
+
 def _shade(shade_fn, sensor, px, py, size):
     """Shade rays through film positions (px, py) in pixels: (radiance (n, 3), shape id, normal)."""
-    pos = mi.Point2f(mi.Float(px.astype(np.float32)) / size[0], mi.Float(py.astype(np.float32)) / size[1])
-    ray, weight = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
+    ray, weight = _rays(sensor, px, py, size)
     L, shape, normal = shade_fn(ray)
     L = L * weight
     dr.eval(L, shape, normal)
     return (np.asarray(L.numpy(), np.float64).reshape(3, -1).T, np.asarray(shape.numpy()),
             np.asarray(normal.numpy(), np.float64).reshape(3, -1).T)
+
+
+def pixel_centres(value_fn, sensor):
+    """(h, w) numpy array of value_fn(ray) -> Float at every pixel centre."""
+    w, h = (int(v) for v in sensor.film().crop_size())
+    y, x = np.mgrid[0:h, 0:w]
+    ray, _ = _rays(sensor, x.ravel() + 0.5, y.ravel() + 0.5, (w, h))
+    return np.asarray(value_fn(ray).numpy(), np.float64).reshape(h, w)
 
 
 def edge_pixels(shape, normal):

@@ -110,15 +110,16 @@ def make_integrator_class():
            - Linear pieces (1-4) of the SG-over-spherical-triangle integral. (Default: 3)
          * - cut_error
            - |float|
-           - Relative error at which a cut of the reflector tree stops refining; reserved for the
-             reflector tree (every triangle is evaluated for now). (Default: 0.01)
+           - A cut through the reflector tree stops refining a node once its error bound is below
+             this fraction of the receiver's estimated total; 0 refines to every triangle (brute
+             force). (Default: 0.01)
          * - max_cut
            - |int|
-           - Largest cut per receiver, in nodes; reserved for the reflector tree. (Default: 1000)
+           - Largest cut per receiver, in tree nodes and triangles. (Default: 1000)
          * - tree_threshold
            - |int|
-           - Meshes with fewer triangles are evaluated triangle by triangle; reserved for the
-             reflector tree. (Default: 200)
+           - Meshes with at least this many reflector triangles (after subdivision) get a
+             reflector tree; smaller ones are evaluated triangle by triangle. (Default: 200)
          * - light_visibility
            - |string|
            - Light -> reflector visibility: ``raytrace`` (shadow rays from ``vsm_samples``
@@ -163,11 +164,13 @@ def make_integrator_class():
             self.data = None
             self._indirect_in_sample = True    # False while render() runs the direct pass alone
             self._in_base_render = False
-            for name in ("cut_error", "max_cut", "tree_threshold", "vsm_resolution", "vpl_count",
-                         "ism_resolution"):
+            # opaque, so that changing them does not compile the kernel again
+            self._cut_error = dr.opaque(mi.Float, self.opts["cut_error"])
+            self._max_cut = dr.opaque(mi.Float, self.opts["max_cut"])
+            for name in ("vsm_resolution", "vpl_count", "ism_resolution"):
                 if name in props:
-                    log.warning("sgreflect: '%s' has no effect yet (reflector tree / shadow maps are "
-                                "not implemented); every triangle is evaluated exactly", name)
+                    log.warning("sgreflect: '%s' has no effect yet (shadow maps and VPLs are not "
+                                "implemented)", name)
 
         def properties(self):
             """The properties as a dict for mi.load_dict, e.g. to build a variant of this integrator."""
@@ -182,7 +185,8 @@ def make_integrator_class():
                                            area_samples=self.opts["area_samples"],
                                            visibility_samples=self.opts["vsm_samples"],
                                            max_triangles=self.opts["max_triangles"],
-                                           effects=self.opts["effects"])
+                                           effects=self.opts["effects"],
+                                           tree_threshold=self.opts["tree_threshold"])
             self.data = scene_data.prepare(scene, settings) if self.opts["indirect"] else None
             self._scene, self._fingerprint = scene, fp
 
@@ -219,14 +223,22 @@ def make_integrator_class():
             return img + mi.TensorXf(full)
 
         def _shade_indirect(self, scene, ray, active=True):
-            """Indirect radiance, shape id, normal and validity of the first hit of each ray."""
+            """Indirect radiance, shape id, normal, validity of the first hit of each ray, and the
+            number of reflector elements (tree nodes and triangles) its cut evaluated."""
             si = scene.ray_intersect(ray, active)
             valid = mi.Bool(active) & si.is_valid()
             rec, on = one_bounce.receiver(si, self.data.buffers, valid)
-            L = one_bounce.indirect(scene, si, self.data, rec, on, self.opts["pieces"],
-                                    self.opts["receiver_visibility"])
+            L, size = one_bounce.indirect(scene, si, self.data, rec, on, self.opts["pieces"],
+                                          self.opts["receiver_visibility"], self._cut_error, self._max_cut)
             shape = dr.select(valid, dr.reinterpret_array(mi.UInt32, si.shape), 0xFFFFFFFF)
-            return dr.select(dr.isfinite(L), L, 0.0), shape, dr.select(valid, si.n, 0.0), valid
+            return dr.select(dr.isfinite(L), L, 0.0), shape, dr.select(valid, si.n, 0.0), valid, size
+
+        def cut_size_image(self, scene, sensor=0):
+            """(h, w) numpy array: elements evaluated per receiver at each pixel centre (0: no receiver)."""
+            if isinstance(sensor, int):
+                sensor = scene.sensors()[sensor]
+            self.prepare(scene)
+            return indirect_pass.pixel_centres(lambda ray: self._shade_indirect(scene, ray)[4], sensor)
 
         def sample(self, scene, sampler, ray, medium=None, active=True):
             L = mi.Spectrum(0.0)
@@ -234,7 +246,7 @@ def make_integrator_class():
             if self.opts["direct"]:
                 L, valid, _ = self.direct_integrator.sample(scene, sampler, ray, medium, active)
             if self.opts["indirect"] and self._indirect_in_sample:
-                Li, _, _, hit = self._shade_indirect(scene, ray, active)
+                Li, _, _, hit, _ = self._shade_indirect(scene, ray, active)
                 L += Li
                 if not self.opts["direct"]:
                     valid = hit

@@ -33,11 +33,13 @@ class IncidentLight:
     irradiance: (rgb) irradiance on a plane facing the sample, W/m^2 (no cosine), already
         multiplied by the sample's weight 1/K and by its visibility.
     inv_sharpness: 1/lambda of the sample seen as an SG light; 0 for point and directional lights.
+    light: index of the emitter in ``reflecting_emitters(scene)``.
     """
     triangle: np.ndarray
     direction: np.ndarray
     irradiance: np.ndarray
     inv_sharpness: np.ndarray
+    light: np.ndarray
 
 
 def reflecting_emitters(scene):
@@ -74,7 +76,7 @@ def incident_light(scene, centroids, face_normals, vis_points, bulge, area_sampl
     """
     N = len(centroids)
     rows = []
-    for emitter in reflecting_emitters(scene):
+    for index, emitter in enumerate(reflecting_emitters(scene)):
         uv, delta = _emitter_samples(emitter, area_samples)
         K = len(uv)
         tri = np.repeat(np.arange(N), K)
@@ -97,11 +99,13 @@ def incident_light(scene, centroids, face_normals, vis_points, bulge, area_sampl
                                               inv_lambda.reshape(N, K), face_normals)
             tri = np.arange(N)
         keep = E.max(axis=1) > 0
-        rows.append(IncidentLight(tri[keep], d[keep], E[keep], inv_lambda[keep]))
+        rows.append(IncidentLight(tri[keep], d[keep], E[keep], inv_lambda[keep],
+                                  np.full(int(keep.sum()), index)))
     if not rows:
-        return IncidentLight(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+        return IncidentLight(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0),
+                             np.zeros(0, np.int64))
     return IncidentLight(*(np.concatenate([getattr(r, f) for r in rows])
-                           for f in ('triangle', 'direction', 'irradiance', 'inv_sharpness')))
+                           for f in ('triangle', 'direction', 'irradiance', 'inv_sharpness', 'light')))
 
 
 def _merge_samples(d, E, inv_lambda, normals):
@@ -135,7 +139,7 @@ def facing_any_light(scene, tris, twosided):
     n = tris.face_normals
     P, M = pts.reshape(-1, 3), np.repeat(n, 4, axis=0)
     lit = np.zeros(len(P), bool)
-    for emitter in reflecting_emitters(scene):
+    for index, emitter in enumerate(reflecting_emitters(scene)):
         uv, _ = _emitter_samples(emitter, 4)
         K = len(uv)
         ds, spec = sample_emitter(emitter, P, M, uv)

@@ -12,16 +12,17 @@ as the spherical triangle Omega_T, with omega* the direction in which the smooth
 with the receiver's glossy lobes p_x = reflect(o, n), lambda_x = lambda_D / (4 n.o) (one per NDF
 lobe, ``sg.ndf_lobes``; their terms are summed), the smooth factor
 H(w) = k_s mu_D c F(w.h) G1(n.w) G1(n.o) / (4 n.o) (c: ``lobe_energy``), and S_T the SG integral over Omega_T
-(``triangle.sg_triangle_integral``, Float64). Reflectors are looped over in symbolic Dr.Jit loops,
-one loop for the diffusely lit triangles and one for the glossy lobes; the terms a scene lacks are
-not traced at all. Directions point away from the surface they belong to.
+(``triangle.sg_triangle_integral``, Float64). ``triangle_radiance`` evaluates one triangle: its
+diffuse terms, then a symbolic loop over its lobe slots (one per light, NDF lobe and side);
+``indirect`` loops over the triangles outside any tree and hands the trees to ``cut``. The terms
+a scene lacks are not traced at all. Directions point away from the surface they belong to.
 """
 from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
 
-from . import lobe_energy, sg, triangle
+from . import cut, lobe_energy, sg, triangle
 from .reflected_light import transmission
 
 COS_EPS = 1e-4
@@ -187,53 +188,58 @@ def _sg_integral(T, axis, sharpness, pieces, active):
                       lambda ax, lam: mi.Float(0.0))
 
 
-def indirect(scene, si, data, rec, active, pieces, visibility):
-    """One-bounce radiance at the receivers (Color3f), summed over both reflector loops."""
+def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
+    """Exact one-bounce radiance (Color3f) at the receivers from reflector triangle `t` (UInt32 per
+    lane): the diffuse terms from its diffusely reflected radiance, then the glossy terms of each
+    of its lobe slots (a symbolic loop; empty slots cost a gather). Visibility is traced once per
+    triangle, by the first term that can reach the receiver."""
     b, fx = data.buffers, data.effects
     x = mi.Point3d(rec.p)
-    L = mi.Color3f(0.0)
-    has_diffuse = active & dr.any(rec.diffuse > 0)
-    has_glossy = active & dr.any(rec.specular > 0)
+    T = _reflector(b, t, x, rec.p, active)
+    on = active & T.off_plane
+    has_diffuse = on & dr.any(rec.diffuse > 0)
+    has_glossy = on & dr.any(rec.specular > 0)
+    seen = mi.Float(-1.0)                # -1: not traced yet
 
+    def visibility_for(seen, need):
+        need &= seen < 0
+        return dr.select(need, _visible(scene, si, T, visibility, need), seen)
+
+    L = mi.Color3f(0.0)
     if fx['diffuse_diffuse'] or fx['diffuse_glossy']:
-        def body(i, acc):
-            T = _reflector(b, i, x, rec.p, active)
-            Ld = dr.select(T.height > 0, dr.gather(mi.Color3f, b['radiance_front'], i, active),
-                           dr.gather(mi.Color3f, b['radiance_back'], i, active))
-            Ld *= transmission(dr.abs(dr.dot(T.normal, T.w)), dr.gather(mi.Float, b['tri_diffuse_eta'], i, active))
-            on = active & T.off_plane & dr.any(Ld > 0)
-            dd = on & has_diffuse if fx['diffuse_diffuse'] else mi.Bool(False)
-            dg = [on & has_glossy & (mu > 0) & _may_reach(T, rec.lobe_axis, lam) if fx['diffuse_glossy']
-                  else mi.Bool(False) for lam, mu in zip(rec.lobe_sharpness, rec.lobe_amplitude)]
-            seen = _visible(scene, si, T, visibility, dd | dg[0] | dg[1])
-            term = mi.Color3f(0.0)
-            if fx['diffuse_diffuse']:
-                gamma = mi.Vector3f(triangle.vector_irradiance(*T.a))
-                term += dr.select(dd, rec.diffuse_factor(T.w) * dr.maximum(dr.dot(rec.n, gamma), 0.0), 0.0)
-            if fx['diffuse_glossy']:
-                for lam, mu, on_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, dg):
-                    w = _peak_direction(T, rec.lobe_axis, lam)
-                    S = _sg_integral(T, rec.lobe_axis, lam, pieces, on_k & (seen > 0))
-                    term += rec.glossy_factor(w) * (mu * S)
-            return i + 1, acc + Ld * term * seen
-        _, L = dr.while_loop((mi.UInt32(0), L), lambda i, acc: active & (i < data.n_triangles), body,
-                             labels=('i', 'L'), label='sgreflect_diffuse_reflectors')
+        Ld = dr.select(T.height > 0, dr.gather(mi.Color3f, b['radiance_front'], t, on),
+                       dr.gather(mi.Color3f, b['radiance_back'], t, on))
+        Ld *= transmission(dr.abs(dr.dot(T.normal, T.w)), dr.gather(mi.Float, b['tri_diffuse_eta'], t, on))
+        lit = dr.any(Ld > 0)
+        dd = has_diffuse & lit if fx['diffuse_diffuse'] else mi.Bool(False)
+        dg = [has_glossy & lit & (mu > 0) & _may_reach(T, rec.lobe_axis, lam) if fx['diffuse_glossy']
+              else mi.Bool(False) for lam, mu in zip(rec.lobe_sharpness, rec.lobe_amplitude)]
+        seen = visibility_for(seen, dd | dg[0] | dg[1])
+        term = mi.Color3f(0.0)
+        if fx['diffuse_diffuse']:
+            gamma = mi.Vector3f(triangle.vector_irradiance(*T.a))
+            term += dr.select(dd, rec.diffuse_factor(T.w) * dr.maximum(dr.dot(rec.n, gamma), 0.0), 0.0)
+        if fx['diffuse_glossy']:
+            for lam, mu, on_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, dg):
+                w = _peak_direction(T, rec.lobe_axis, lam)
+                S = _sg_integral(T, rec.lobe_axis, lam, pieces, on_k & (seen > 0))
+                term += rec.glossy_factor(w) * (mu * S)
+        L += Ld * term * dr.maximum(seen, 0.0)
 
     if fx['glossy_diffuse'] or fx['glossy_glossy']:
-        def body(j, acc):
-            t = dr.gather(mi.UInt32, b['lobe_tri'], j, active)
-            T = _reflector(b, t, x, rec.p, active)
-            on = active & T.off_plane & (T.height * dr.gather(mi.Float, b['lobe_side'], j, active) > 0)
-            axis = -dr.gather(mi.Vector3f, b['lobe_axis'], j, on)        # as seen from the receiver
-            lam = dr.gather(mi.Float, b['lobe_sharpness'], j, on)
+        def body(s, seen, acc):
+            j = t * data.n_slots + s
             A = dr.gather(mi.Color3f, b['lobe_amplitude'], j, on)
-            gd = on & has_diffuse & _may_reach(T, axis, lam) if fx['glossy_diffuse'] else mi.Bool(False)
+            lit = on & dr.any(A > 0) & (T.height * dr.gather(mi.Float, b['slot_side'], s, on) > 0)
+            axis = -dr.gather(mi.Vector3f, b['lobe_axis'], j, lit)        # as seen from the receiver
+            lam = dr.gather(mi.Float, b['lobe_sharpness'], j, lit)
+            gd = lit & has_diffuse & _may_reach(T, axis, lam) if fx['glossy_diffuse'] else mi.Bool(False)
             gg = [mi.Bool(False)] * 2
             if fx['glossy_glossy']:
                 for k, (lam_x, mu) in enumerate(zip(rec.lobe_sharpness, rec.lobe_amplitude)):
                     p, lam_p, log_mu = sg.sg_product(axis, lam, rec.lobe_axis, lam_x)
-                    gg[k] = on & has_glossy & (mu > 0) & _may_reach(T, p, lam_p, log_mu)
-            seen = _visible(scene, si, T, visibility, gd | gg[0] | gg[1])
+                    gg[k] = lit & has_glossy & (mu > 0) & _may_reach(T, p, lam_p, log_mu)
+            seen = visibility_for(seen, gd | gg[0] | gg[1])
             term = mi.Color3f(0.0)
             if fx['glossy_diffuse']:
                 S = _sg_integral(T, axis, lam, pieces, gd & (seen > 0))
@@ -248,7 +254,24 @@ def indirect(scene, si, data, rec, active, pieces, visibility):
                     S = _sg_integral(T, p, lam_p, pieces, on_k & (seen > 0))
                     w = _peak_direction(T, mi.Vector3f(p), mi.Float(lam_p))
                     term += rec.glossy_factor(w) * (mu * S * mi.Float(dr.exp(log_mu)))
-            return j + 1, acc + A * term * seen
-        _, L = dr.while_loop((mi.UInt32(0), L), lambda j, acc: active & (j < data.n_lobes), body,
-                             labels=('j', 'L'), label='sgreflect_glossy_lobes')
+            return s + 1, seen, acc + A * term * dr.maximum(seen, 0.0)
+        _, _, L = dr.while_loop((mi.UInt32(0), seen, L), lambda s, seen, acc: on & (s < data.n_slots), body,
+                                labels=('s', 'seen', 'L'), label='sgreflect_lobe_slots')
     return L
+
+
+def indirect(scene, si, data, rec, active, pieces, visibility, cut_error, max_cut):
+    """One-bounce radiance at the receivers (Color3f) and the number of elements evaluated per
+    receiver (Float): every loose triangle exactly, then a cut through each reflector tree."""
+    def leaf(t, act):
+        return triangle_radiance(scene, si, data, rec, t, act, pieces, visibility)
+
+    def body(t, acc):
+        return t + 1, acc + leaf(t, active)
+    _, L = dr.while_loop((mi.UInt32(0), mi.Color3f(0.0)), lambda t, acc: active & (t < data.n_loose), body,
+                         labels=('t', 'L'), label='sgreflect_loose_triangles')
+    count = dr.select(active, mi.Float(data.n_loose), 0.0)
+    if data.n_roots:
+        L, size = cut.tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, visibility)
+        count += size
+    return L, count

@@ -30,9 +30,11 @@ COS_EPS = 1e-4
 class ReflectedLight:
     """diffuse: (N, 2, 3) radiance factor of each triangle's front (0) and back (1) side;
     the plastic transmission T(n.r) toward the receiver is applied at render time.
-    Lobes: one row per (triangle, light sample) with a glossy reflection."""
+    Lobes: one row per (triangle, light, NDF lobe) with a glossy reflection."""
     diffuse: np.ndarray
     lobe_triangle: np.ndarray
+    lobe_light: np.ndarray       # index of the light (IncidentLight.light)
+    lobe_ndf: np.ndarray         # index of the material's NDF lobe (sg.ndf_lobes)
     lobe_side: np.ndarray        # +1: leaves the front side (face normal), -1: the back side
     lobe_axis: np.ndarray        # (M, 3) unit, away from the reflector
     lobe_sharpness: np.ndarray   # (M,)
@@ -69,7 +71,7 @@ def reflected_light(face_normals, shading_normals, tri_material, incident, table
     cos_i = np.einsum('ij,ij->i', n, i)
     lit &= cos_i > 0
     t, m, i, n, cos_i, sign = t[lit], m[lit], i[lit], n[lit], cos_i[lit], sign[lit]
-    E = incident.irradiance[lit]
+    E, light = incident.irradiance[lit], incident.light[lit]
     inv_l = incident.inv_sharpness[lit]
 
     # Diffuse part, summed per triangle and side.
@@ -80,12 +82,13 @@ def reflected_light(face_normals, shading_normals, tri_material, incident, table
 
     # Glossy lobes: one per light sample and SG lobe of the material's NDF.
     g = table['specular'][m].max(axis=1) > 0
-    t, m, i, n, cos_i, sign, E, inv_l = (a[g] for a in (t, m, i, n, cos_i, sign, E, inv_l))
+    t, m, i, n, cos_i, sign, E, inv_l, light = (a[g] for a in (t, m, i, n, cos_i, sign, E, inv_l, light))
     rows = [_glossy_lobes(i, n, cos_i, E, inv_l, table, m, k) for k in range(table['ndf_sharpness'].shape[1])]
     amp, axis, lam = (np.concatenate([r[f] for r in rows]) for f in range(3))
-    t, sign = np.tile(t, len(rows)), np.tile(sign, len(rows))
+    ndf = np.repeat(np.arange(len(rows)), len(t))
+    t, sign, light = np.tile(t, len(rows)), np.tile(sign, len(rows)), np.tile(light, len(rows))
     keep = (amp.max(axis=1) > 0) & np.isfinite(amp).all(axis=1) & np.isfinite(lam)
-    return ReflectedLight(diffuse, t[keep], sign[keep], axis[keep], lam[keep], amp[keep])
+    return ReflectedLight(diffuse, t[keep], light[keep], ndf[keep], sign[keep], axis[keep], lam[keep], amp[keep])
 
 
 def _glossy_lobes(i, n, cos_i, E, inv_l, table, m, k):

@@ -9,16 +9,18 @@ Runs once per scene (and again when the scene changes), in numpy and Dr.Jit:
    constant over a triangle, so its extent must be small against its distance to the light);
 3. the light arriving at each triangle (``lights``) and the radiance it reflects (``reflected_light``);
 4. which of the four one-bounce terms the scene has (``effects``);
-5. flat device arrays for the kernel (``one_bounce``).
+5. the reflector tree over every mesh with at least ``tree_threshold`` triangles (``tree``);
+6. flat device arrays for the kernel (``one_bounce``, ``cut``).
 """
 import logging
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import geometry, lights, materials, reflected_light
+from . import geometry, lights, materials, reflected_light, tree as reflector_tree
 
 log = logging.getLogger("sgreflect")
 
@@ -30,6 +32,8 @@ EXTENT_RATIO_DIFFUSE, EXTENT_RATIO_SHARP = 0.25, 0.05
 EXTENT_RATIO_SCENE = 1.0 / 24.0
 #: ... but never below this fraction of the diagonal (triangles that touch a light).
 MIN_EXTENT_SCENE = 1.0 / 400.0
+#: In the tree's 6-D split points a unit normal counts as this fraction of the scene diagonal.
+TREE_NORMAL_SCALE = 1.0 / 8.0
 
 
 @dataclass
@@ -40,14 +44,21 @@ class Settings:
     visibility_samples: int = 16
     max_triangles: int = 5000
     effects: str = "auto"
+    tree_threshold: int = 200
 
 
 @dataclass
 class SceneData:
-    """What the kernel needs, on the device. Counts are opaque so that a new scene reuses the kernel."""
+    """What the kernel needs, on the device. Counts are opaque so that a new scene reuses the kernel.
+
+    Elements 0..n_triangles-1 are the reflector triangles, the first n_loose of them outside any
+    tree; elements from n_triangles on are the tree's inner nodes (``tree``). Every triangle and
+    node has n_slots lobe slots, one per (light, NDF lobe, side) that occurs in the scene."""
     effects: dict
     n_triangles: object = None
-    n_lobes: object = None
+    n_loose: object = None
+    n_roots: int = 0
+    n_slots: object = None
     buffers: dict = field(default_factory=dict)
     stats: dict = field(default_factory=dict)
 
@@ -83,8 +94,8 @@ def prepare(scene, settings: Settings) -> SceneData:
     reflective = (table['diffuse'].max(axis=1) > 0) | (table['specular'].max(axis=1) > 0)
 
     # 2. Reflector triangles.
-    parts, tri_mat = [], []
-    for shape, mat_index in zip(shapes, shape_mat):
+    parts, tri_mat, tri_group = [], [], []
+    for group, (shape, mat_index) in enumerate(zip(shapes, shape_mat)):
         if not reflective[mat_index]:
             continue
         try:
@@ -94,6 +105,7 @@ def prepare(scene, settings: Settings) -> SceneData:
             continue
         parts.append(tris)
         tri_mat.append(np.full(len(tris), mat_index))
+        tri_group.append(np.full(len(tris), group))
     emitters = lights.reflecting_emitters(scene)
     if scene.environment() is not None:
         _warn_once(warned, "environment light: lights the scene directly; its one-bounce light is not "
@@ -106,10 +118,11 @@ def prepare(scene, settings: Settings) -> SceneData:
                          "black or cannot be tessellated); nothing to reflect")
     tris = geometry.Triangles(*(np.concatenate([getattr(p, f) for p in parts])
                                 for f in ('vertices', 'normals', 'curvature')))
-    tri_mat = np.concatenate(tri_mat)
+    tri_mat, tri_group = np.concatenate(tri_mat), np.concatenate(tri_group)
     n_input = len(tris)
 
-    tris, tri_mat = _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warned)
+    tris, src = _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warned)
+    tri_mat, tri_group = tri_mat[src], tri_group[src]
 
     # 3. Light at the triangles and what they reflect.
     fn, sn, cen = tris.face_normals, tris.shading_normals, tris.centroids
@@ -131,38 +144,83 @@ def prepare(scene, settings: Settings) -> SceneData:
                              has_diffuse_receiver=bool((table['diffuse'][receivers].max(axis=1) > 0).any()),
                              has_glossy_receiver=bool((table['specular'][receivers].max(axis=1) > 0).any()))
 
-    # 5. Device buffers: lit triangles first (the diffuse loop runs over them), then the
-    #    triangles that only carry glossy lobes.
-    used = np.zeros(len(tris), bool)
+    # 5. The triangles that send out light, loose ones first, and the tree over the rest.
+    slot_keys, lobe_slot = np.unique(np.stack([refl.lobe_light, refl.lobe_ndf, refl.lobe_side.astype(np.int64)], 1),
+                                     axis=0, return_inverse=True)
+    used = lit.copy()
     used[refl.lobe_triangle] = True
-    order = np.concatenate([np.nonzero(lit)[0], np.nonzero(used & ~lit)[0]])
+    group_size = np.bincount(tri_group[used], minlength=len(shapes))
+    in_tree = used & (group_size[tri_group] >= settings.tree_threshold)
+    order = np.concatenate([np.nonzero(used & ~in_tree)[0], np.nonzero(in_tree)[0]])
     remap = np.full(len(tris), -1)
     remap[order] = np.arange(len(order))
-    n_diffuse = int(lit.sum())
+    S, N = len(slot_keys), len(order)
+    amplitude, axis, sharpness = np.zeros((N, S, 3)), np.zeros((N, S, 3)), np.zeros((N, S))
+    rows = (remap[refl.lobe_triangle], lobe_slot.ravel())
+    amplitude[rows], axis[rows], sharpness[rows] = refl.lobe_amplitude, refl.lobe_axis, refl.lobe_sharpness
 
+    timer = time.perf_counter()
+    bb = scene.bbox()
+    diag = float(np.linalg.norm(np.array(bb.max, np.float64) - np.array(bb.min, np.float64)))
+    tree = reflector_tree.build(tris.vertices[order], np.where(in_tree[order], tri_group[order], -1 - np.arange(N)),
+                                settings.tree_threshold, TREE_NORMAL_SCALE * diag)
+    radiance = reflector_tree.node_radiance(tree, refl.diffuse[order])
+    lobes = reflector_tree.node_lobes(tree, amplitude, axis, sharpness)
+    build_s = time.perf_counter() - timer
+
+    # 6. Device buffers.
+    f32 = lambda a: mi.Float(np.ascontiguousarray(a, np.float32).ravel())
+    u32 = lambda a: mi.UInt32(np.ascontiguousarray(a, np.uint32).ravel())
     b = {}
     V = tris.vertices[order]
     for k in range(3):
         b[f'v{k}'] = mi.Float64(V[:, k].ravel())
-    b['normal'] = mi.Float(fn[order].ravel().astype(np.float32))
-    b['bulge'] = mi.Float(tris.bulge[order].astype(np.float32))
-    b['radiance_front'] = mi.Float(refl.diffuse[order, 0].ravel().astype(np.float32))
-    b['radiance_back'] = mi.Float(refl.diffuse[order, 1].ravel().astype(np.float32))
-    b['tri_diffuse_eta'] = mi.Float(table['diffuse_eta'][tri_mat[order]].astype(np.float32))
-    b['lobe_tri'] = mi.UInt32(remap[refl.lobe_triangle].astype(np.uint32))
-    b['lobe_side'] = mi.Float(refl.lobe_side.astype(np.float32))
-    b['lobe_axis'] = mi.Float(refl.lobe_axis.ravel().astype(np.float32))
-    b['lobe_sharpness'] = mi.Float(refl.lobe_sharpness.astype(np.float32))
-    b['lobe_amplitude'] = mi.Float(refl.lobe_amplitude.ravel().astype(np.float32))
+    b['normal'] = f32(fn[order])
+    b['bulge'] = f32(tris.bulge[order])
+    b['tri_diffuse_eta'] = f32(table['diffuse_eta'][tri_mat[order]])
+    b['slot_side'] = f32(slot_keys[:, 2])
+    # per element (triangles, then inner nodes)
+    for side, name in enumerate(('front', 'back')):
+        for stat, values in zip(('', '_lo', '_hi'), radiance):
+            b[f'radiance_{name}{stat}'] = f32(values[:, side])
+    for name in ('axis', 'sharpness', 'amplitude', 'amplitude_lo', 'amplitude_hi', 'sharpness_lo',
+                 'sharpness_hi', 'cone'):
+        values = getattr(lobes, name)
+        b['lobe_' + name] = f32(np.where(np.isfinite(values), values, 3e38))
+    # per inner node
+    M = tree.n_nodes
+    node = slice(N, N + M)
+    b['node_left'], b['node_right'] = u32(tree.left), u32(tree.right)
+    parent = np.zeros(M, np.int64)
+    inner = lambda c: c >= N
+    parent[tree.left[inner(tree.left)] - N] = N + np.nonzero(inner(tree.left))[0]
+    parent[tree.right[inner(tree.right)] - N] = N + np.nonzero(inner(tree.right))[0]
+    b['node_parent'] = u32(parent)
+    b['node_centre'] = f32(tree.centre[node])
+    b['node_area'] = f32(tree.area[node])
+    b['node_area_vector'] = f32(tree.area_vector[node])
+    b['node_normal'] = f32(tree.normal[node])
+    b['node_cone'] = f32(tree.cone[node])
+    b['node_box_lo'], b['node_box_hi'] = f32(tree.box_lo[node]), f32(tree.box_hi[node])
+    cov = tree.covariance[node]
+    b['node_covariance'] = f32(np.stack([cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2],
+                                         cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]], axis=1))
+    b['node_representative'] = u32(tree.representative[node])
+    b['roots'] = u32(tree.roots)
     b.update(_receiver_table(keys, table))
     dr.eval(*b.values())
 
-    stats = dict(input_triangles=n_input, triangles=len(tris), diffuse_triangles=n_diffuse,
-                 lobes=len(refl.lobe_triangle), emitters=len(emitters))
+    n_loose = len(tree.loose)
+    stats = dict(input_triangles=n_input, triangles=N, loose_triangles=n_loose,
+                 diffuse_triangles=int(lit.sum()), lobes=len(refl.lobe_triangle), slots=S,
+                 emitters=len(emitters), tree_nodes=M, tree_roots=len(tree.roots),
+                 tree_depth=int(tree.depth.max(initial=-1)) + 1, tree_build_s=build_s)
     log.info("sgreflect: %d reflector triangles (%d before subdivision), %d diffusely lit, "
-             "%d glossy lobes from %d emitters", len(tris), n_input, n_diffuse, stats['lobes'], len(emitters))
-    return SceneData(effects=effects, n_triangles=dr.opaque(mi.UInt32, n_diffuse),
-                     n_lobes=dr.opaque(mi.UInt32, len(refl.lobe_triangle)), buffers=b, stats=stats)
+             "%d glossy lobes from %d emitters; %d in %d trees (%d nodes, depth %d, built in %.2f s)",
+             N, n_input, stats['diffuse_triangles'], stats['lobes'], len(emitters), N - n_loose,
+             len(tree.roots), M, stats['tree_depth'], build_s)
+    return SceneData(effects=effects, n_triangles=dr.opaque(mi.UInt32, N), n_loose=dr.opaque(mi.UInt32, n_loose),
+                     n_roots=len(tree.roots), n_slots=dr.opaque(mi.UInt32, S), buffers=b, stats=stats)
 
 
 def _receiver_table(keys, table):
@@ -194,7 +252,8 @@ def _light_distance(scene, centroids, emitters):
 
 
 def _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warned):
-    """Subdivide the lit triangles so that each is small against its distance to the light.
+    """Subdivide the lit triangles so that each is small against its distance to the light;
+    returns the triangles and the index of the input triangle each comes from.
 
     Triangles that no light reaches from the front (or from either side, for two-sided
     materials) reflect nothing and are dropped first.
@@ -218,7 +277,7 @@ def _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warne
     if capped:
         _warn_once(warned, f"subdivision stopped at max_triangles={settings.max_triangles}: some reflector "
                            "triangles stay larger than the one-bounce model wants (raise max_triangles)")
-    return out, tri_mat[src]
+    return out, np.nonzero(lit)[0][src]
 
 
 def decide_effects(requested, has_diffuse_reflector, has_glossy_reflector,

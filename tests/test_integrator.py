@@ -167,7 +167,9 @@ def test_effects_are_additive():
     scene = mi.load_dict(plane_and_panel({"type": "roughplastic", "alpha": 0.15,
                                           "diffuse_reflectance": {"type": "rgb", "value": 0.4}},
                                          floor={"type": "roughplastic", "alpha": 0.3}, res=16))
-    base = {"type": "sgreflect", "direct": False, "edge_spp": 1}
+    # brute force: with the reflector tree the cuts depend on the total, so the parts differ
+    # from the whole by up to the cut's error (test_tree checks that error)
+    base = {"type": "sgreflect", "direct": False, "edge_spp": 1, "tree_threshold": 10 ** 9}
     total = render(scene, {**base, "effects": "all"}, spp=1)
     parts = [render(scene, {**base, "effects": name}, spp=1)
              for name in ("diffuse_diffuse", "diffuse_glossy", "glossy_diffuse", "glossy_glossy")]

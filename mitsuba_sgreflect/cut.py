@@ -1,0 +1,336 @@
+"""Per-receiver cuts through the reflector tree: node estimate, error bound, traversal (ALGORITHM.md §5.2–6).
+
+For a receiver x and an inner node N of the tree (``tree``), seen from x inside the cone of
+directions toward its bounding box (axis a_b, half-angle beta_b):
+
+- the **estimate** replaces the node's triangles by an SG visibility mask
+  V(w) = c_N G(w; r_N, lambda_N) of the node's solid angle (r_N toward its centre, lambda_N from its
+  positional covariance across the line of sight), and its radiance by the node's mean diffuse
+  radiance and merged reflected lobes (``tree.node_lobes``); each of the four terms is then one
+  closed-form SG inner product (the product with the receiver's lobe first, for glossy receivers);
+- the **bound** [lo, hi] holds every member's value: the solid angle between
+  A max(0, cos(angle(n_N, -a_b) + cone_N + beta_b)) / d_max^2 and A / d_min^2, the lobes between their
+  values at the nearest and farthest angle the members' axes (within their cone) make with the
+  direction cone, at the sharpness range's ends, and the radiance between the members' min and max.
+  The receiver's smooth factors are taken at the node (as in the paper; visibility is ignored).
+  The estimate is clamped into the bound; the node's error is hi - lo (mean over RGB).
+
+The cut refines, per receiver, the node it pops from a depth-first stack (the child with the
+larger error on top) while that node's error exceeds ``cut_error`` times the running estimate of
+the receiver's total (Lightcuts' criterion, with the sum of all roots' estimates as the start) and
+the cut holds fewer than ``max_cut`` elements. Leaves are evaluated exactly by ``one_bounce``.
+The traversal is stackless (see ``tree_radiance``) and vectorises where a priority queue would
+not: all lanes step together, each on its own node.
+"""
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+
+from . import sg
+from .reflected_light import transmission
+
+#: Upper bound of the solid angle for a receiver inside a node's bounding sphere: large but
+#: finite, so that a zero factor next to it still gives 0 (inf x 0 would be NaN).
+OMEGA_INSIDE = 1e30
+
+
+def _angle(u, v):
+    """Angle between unit vectors, accurate near 0 and pi."""
+    return dr.atan2(dr.norm(dr.cross(u, v)), dr.dot(u, v))
+
+
+def _sg_at(sharpness, angle):
+    """exp(lambda (cos angle - 1)) in the cancellation-free form exp(-2 lambda sin^2(angle/2))."""
+    s = dr.sin(0.5 * dr.clip(angle, 0.0, dr.pi))
+    return dr.exp(-2.0 * sharpness * s * s)
+
+
+def _mean(c):
+    return (c.x + c.y + c.z) * (1.0 / 3.0)
+
+
+@dataclass
+class _NodeView:
+    """One inner node seen from the receivers: directions, solid angle and its bounds."""
+    r: mi.Vector3f          # unit direction from the receiver to the node's centre
+    a_b: mi.Vector3f        # axis of the cone of directions toward the node's bounding box
+    beta_b: mi.Float        # its half-angle (pi when the receiver is inside the bounding sphere)
+    front: mi.Bool          # the receiver is on the front side of the node's mean plane
+    front_possible: mi.Bool
+    back_possible: mi.Bool
+    front_certain: mi.Bool
+    back_certain: mi.Bool
+    omega: mi.Float         # estimated solid angle |S . r| / d^2 (S = sum of A n)
+    omega_hi: mi.Float
+    omega_lo_front: mi.Float
+    omega_lo_back: mi.Float
+    mask_sharpness: mi.Float
+    mask_scale: mi.Float    # c_N: the mask c_N G(w; r, lambda_N) integrates to omega
+    cos_x: mi.Float         # receiver cosine n . r, clamped to >= 0, and its range over the cone
+    cos_x_lo: mi.Float
+    cos_x_hi: mi.Float
+    w_hi: mi.Vector3f       # direction in the cone nearest the receiver's normal
+
+
+def _view(b, n, rec, active):
+    g3 = lambda name: dr.gather(mi.Vector3f, b[name], n, active)
+    centre, S = g3('node_centre'), g3('node_area_vector')
+    normal, lo, hi = g3('node_normal'), g3('node_box_lo'), g3('node_box_hi')
+    area = dr.gather(mi.Float, b['node_area'], n, active)
+    cone = dr.gather(mi.Float, b['node_cone'], n, active)
+    cov = [dr.gather(mi.Float, b['node_covariance'], 6 * n + k, active) for k in range(6)]
+    x = rec.p
+
+    d_vec = centre - x
+    d2 = dr.maximum(dr.squared_norm(d_vec), 1e-20)
+    r = d_vec * dr.rsqrt(d2)
+    box_c, radius = 0.5 * (lo + hi), 0.5 * dr.norm(hi - lo)
+    to_box = box_c - x
+    d_b = dr.norm(to_box)
+    a_b = to_box / dr.maximum(d_b, 1e-20)
+    inside = d_b <= radius * 1.0001
+    beta_b = dr.select(inside, dr.pi, dr.asin(dr.minimum(radius / dr.maximum(d_b, 1e-20), 1.0)))
+    d_min = dr.maximum(dr.norm(x - dr.clip(x, lo, hi)), 1e-6 * (radius + d_b))
+    d_max = dr.norm(dr.maximum(dr.abs(x - lo), dr.abs(x - hi)))
+
+    theta = _angle(normal, -a_b)            # node normal vs the direction node -> receiver
+    spread = beta_b + cone
+    half = 0.5 * dr.pi
+    omega_lo = lambda angle: area * dr.maximum(dr.cos(dr.minimum(angle, dr.pi)), 0.0) / (d_max * d_max)
+
+    # covariance across the line of sight -> sharpness of the mask (lambda_N = d^2 / sigma_perp^2)
+    xx, yy, zz, xy, xz, yz = cov
+    rSr = r.x * r.x * xx + r.y * r.y * yy + r.z * r.z * zz + 2.0 * (r.x * r.y * xy + r.x * r.z * xz + r.y * r.z * yz)
+    sigma2 = dr.maximum(0.5 * (xx + yy + zz - rSr), 1e-12 * d2)
+    lam_n = d2 / sigma2
+    omega = dr.abs(dr.dot(S, r)) / d2
+    mask_scale = omega * lam_n / (2.0 * dr.pi * (1.0 - dr.exp(-2.0 * lam_n)))
+
+    delta_n = _angle(rec.n, a_b)
+    step = dr.minimum(delta_n, beta_b)
+    perp = rec.n - dr.dot(rec.n, a_b) * a_b
+    perp_n = dr.norm(perp)
+    turn = dr.select(perp_n > 1e-7, perp / dr.maximum(perp_n, 1e-7), 0.0)
+    w_hi = dr.normalize(a_b * dr.cos(step) + turn * dr.sin(step))
+    return _NodeView(
+        r=r, a_b=a_b, beta_b=beta_b, front=dr.dot(normal, -r) > 0,
+        front_possible=theta - spread < half, back_possible=theta + spread > half,
+        front_certain=theta + spread < half, back_certain=theta - spread > half,
+        omega=omega, omega_hi=dr.select(inside, OMEGA_INSIDE, area / (d_min * d_min)),
+        omega_lo_front=omega_lo(theta + spread), omega_lo_back=omega_lo(dr.pi - theta + spread),
+        mask_sharpness=lam_n, mask_scale=mask_scale,
+        cos_x=dr.maximum(dr.dot(rec.n, r), 0.0),
+        cos_x_lo=dr.maximum(dr.cos(dr.minimum(delta_n + beta_b, dr.pi)), 0.0),
+        cos_x_hi=dr.cos(dr.maximum(delta_n - beta_b, 0.0)),
+        w_hi=w_hi)
+
+
+def _mask_integral(V, axis, sharpness):
+    """Integral of the unit SG G(w; axis, sharpness) against the node's visibility mask."""
+    return V.mask_scale * sg.sg_inner_product(axis, sharpness, V.r, V.mask_sharpness)
+
+
+def _visible(scene, si, b, n, V, visibility, active):
+    """1 or 0: a shadow ray toward the centroid of the node's representative triangle."""
+    if visibility == 'none':
+        return dr.select(active, 1.0, 0.0)
+    t = dr.gather(mi.UInt32, b['node_representative'], n, active)
+    c = sum((mi.Point3f(dr.gather(mi.Point3d, b[f'v{k}'], t, active)) for k in range(3)), mi.Point3f(0.0)) / 3.0
+    normal = dr.gather(mi.Vector3f, b['normal'], t, active)
+    lift = normal * (dr.sign(dr.dot(si.p - c, normal)) * dr.gather(mi.Float, b['bulge'], t, active))
+    return dr.select(active & ~scene.ray_test(si.spawn_ray_to(c + lift), active), 1.0, 0.0)
+
+
+def node_estimate(scene, si, data, rec, e, active, visibility):
+    """Estimate, lower and upper bound (Color3f each) of the light of inner node element e.
+    The bounds ignore visibility; the estimate is clamped into them, then visibility applied."""
+    b, fx = data.buffers, data.effects
+    n = e - data.n_triangles
+    V = _view(b, n, rec, active)
+    est, lo_sum, hi_sum = mi.Color3f(0.0), mi.Color3f(0.0), mi.Color3f(0.0)
+    diffuse_w = rec.diffuse_factor(V.r)
+    H, H_hi = rec.glossy_factor(V.r), rec.glossy_factor(V.w_hi)
+    # the receiver's glossy lobes over the direction cone
+    delta_x = _angle(V.a_b, rec.lobe_axis)
+    gx_hi = [_sg_at(lam, delta_x - V.beta_b) for lam in rec.lobe_sharpness]
+    gx_lo = [_sg_at(lam, delta_x + V.beta_b) for lam in rec.lobe_sharpness]
+
+    def add(estimate, lo, hi, on):
+        nonlocal est, lo_sum, hi_sum
+        est += dr.select(on, dr.clip(estimate, lo, hi), 0.0)
+        lo_sum += dr.select(on, lo, 0.0)
+        hi_sum += dr.select(on, hi, 0.0)
+
+    if fx['diffuse_diffuse'] or fx['diffuse_glossy']:
+        side = lambda name: [dr.gather(mi.Color3f, b[f'radiance_{name}{s}'], e, active) for s in ('', '_lo', '_hi')]
+        (mf, lf, hf), (mb, lb, hb) = side('front'), side('back')
+        eta = dr.gather(mi.Float, b['tri_diffuse_eta'], dr.gather(mi.UInt32, b['node_representative'], n, active), active)
+        Ld = dr.select(V.front, mf, mb) * transmission(dr.abs(dr.dot(V.r, dr.gather(mi.Vector3f, b['node_normal'], n, active))), eta)
+        Ld_hi = dr.maximum(dr.select(V.front_possible, hf, 0.0), dr.select(V.back_possible, hb, 0.0))
+        Ld_lo_omega = dr.select(V.front_certain, lf * V.omega_lo_front, 0.0) + \
+            dr.select(V.back_certain, lb * V.omega_lo_back, 0.0)
+        if fx['diffuse_diffuse']:
+            f = diffuse_w * V.cos_x
+            add(Ld * f * V.omega, diffuse_w * V.cos_x_lo * Ld_lo_omega, diffuse_w * V.cos_x_hi * Ld_hi * V.omega_hi,
+                active & dr.any(rec.diffuse > 0))
+        if fx['diffuse_glossy']:
+            for lam, mu, hi_k, lo_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_hi, gx_lo):
+                add(Ld * H * mu * _mask_integral(V, rec.lobe_axis, lam),
+                    H * mu * lo_k * Ld_lo_omega, H_hi * mu * hi_k * Ld_hi * V.omega_hi,
+                    active & dr.any(rec.specular > 0) & (mu > 0))
+
+    if fx['glossy_diffuse'] or fx['glossy_glossy']:
+        def body(s, est, lo_sum, hi_sum):
+            j = e * data.n_slots + s
+            g = lambda T, name: dr.gather(T, b['lobe_' + name], j, active)
+            A, A_lo, A_hi = g(mi.Color3f, 'amplitude'), g(mi.Color3f, 'amplitude_lo'), g(mi.Color3f, 'amplitude_hi')
+            on = active & dr.any(A_hi > 0)
+            axis = -g(mi.Vector3f, 'axis')             # as seen from the receiver
+            lam, lam_lo, lam_hi = g(mi.Float, 'sharpness'), g(mi.Float, 'sharpness_lo'), g(mi.Float, 'sharpness_hi')
+            front = dr.gather(mi.Float, b['slot_side'], s, active) > 0
+            possible = dr.select(front, V.front_possible, V.back_possible)
+            seen = dr.select(front, V.front, ~V.front)
+            omega_lo = dr.select(front & V.front_certain, V.omega_lo_front,
+                                 dr.select(~front & V.back_certain, V.omega_lo_back, 0.0))
+            omega_hi = dr.select(possible, V.omega_hi, 0.0)
+            A = dr.select(seen, A, 0.0)
+            delta_r = _angle(V.a_b, axis)
+            spread = V.beta_b + g(mi.Float, 'cone')
+            gr_hi = _sg_at(lam_lo, delta_r - spread)
+            gr_lo = _sg_at(lam_hi, delta_r + spread)
+            sums = [mi.Color3f(0.0), mi.Color3f(0.0), mi.Color3f(0.0)]
+
+            def term(estimate, lo, hi, on_t):
+                for k, value in enumerate((dr.clip(estimate, lo, hi), lo, hi)):
+                    sums[k] = sums[k] + dr.select(on_t, value, 0.0)
+
+            if fx['glossy_diffuse']:
+                term(A * diffuse_w * V.cos_x * _mask_integral(V, axis, lam),
+                     A_lo * diffuse_w * V.cos_x_lo * gr_lo * omega_lo, A_hi * diffuse_w * V.cos_x_hi * gr_hi * omega_hi,
+                     on & dr.any(rec.diffuse > 0))
+            if fx['glossy_glossy']:
+                for lam_x, mu, hi_k, lo_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_hi, gx_lo):
+                    p, lam_p, log_mu = sg.sg_product(axis, lam, rec.lobe_axis, lam_x)
+                    term(A * H * mu * dr.exp(log_mu) * _mask_integral(V, p, lam_p),
+                         A_lo * H * mu * lo_k * gr_lo * omega_lo, A_hi * H_hi * mu * hi_k * gr_hi * omega_hi,
+                         on & dr.any(rec.specular > 0) & (mu > 0))
+            return s + 1, est + sums[0], lo_sum + sums[1], hi_sum + sums[2]
+        _, est, lo_sum, hi_sum = dr.while_loop((mi.UInt32(0), est, lo_sum, hi_sum),
+                                               lambda s, *rest: active & (s < data.n_slots), body,
+                                               labels=('s', 'est', 'lo', 'hi'), label='sgreflect_node_slots')
+    est *= _visible(scene, si, b, n, V, visibility, active & dr.any(est > 0))
+    return est, lo_sum, hi_sum
+
+
+def _estimate_and_error(scene, si, data, rec, e, active, visibility):
+    """(estimate, error): the error is the bound's width, hi - lo, averaged over RGB."""
+    est, lo, hi = node_estimate(scene, si, data, rec, e, active, visibility)
+    err = _mean(hi - lo)
+    return dr.select(dr.isfinite(est), est, 0.0), dr.select(dr.isfinite(err), err, dr.inf)
+
+
+def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, visibility):
+    """Add to L (Color3f, the loose triangles' light) the light of a cut through every tree.
+
+    leaf(t, active) -> Color3f is the exact light of triangle t. Returns (L, elements in the cut).
+
+    The depth-first traversal keeps no stack (Dr.Jit's per-lane local arrays are read and written
+    as if every lane used the same index on the LLVM backend, and divergent writes fail to
+    compile): a bit per level (UInt32: trees up to 32 levels, 4e9 triangles) records that the other child of the path's node at that level is
+    still to be visited (and which one it is); going back up follows parent pointers. A pending
+    child's estimate is computed again when it is visited. Each step traces the leaf code once and
+    the node code twice, which keeps the kernel (and its compile time) small.
+    """
+    b = data.buffers
+    n_roots = dr.opaque(mi.UInt32, data.n_roots)
+    N = data.n_triangles
+
+    def estimate(e, act):
+        return _estimate_and_error(scene, si, data, rec, e, act, visibility)
+
+    def element(e, act):
+        """(value, error): exact for a leaf, the node estimate otherwise."""
+        return dr.if_stmt((e,), act & (e < N),
+                          lambda e: (leaf(e, act & (e < N)), mi.Float(0.0)),
+                          lambda e: estimate(e, act & (e >= N)))
+
+    def child(e, which, act):
+        n = e - N
+        return dr.select(which, dr.gather(mi.UInt32, b['node_right'], n, act),
+                         dr.gather(mi.UInt32, b['node_left'], n, act))
+
+    def roots_body(r, total):
+        v, _ = estimate(dr.gather(mi.UInt32, b['roots'], r, active), active)
+        return r + 1, total + v
+    _, L_est = dr.while_loop((mi.UInt32(0), L), lambda r, t: active & (r < n_roots), roots_body)
+
+    def tree_body(r, L, L_est, count):
+        pending_roots = mi.Float(n_roots - r - 1)       # each still counts as one element of the cut
+        zero = dr.select(active, mi.UInt32(0), mi.UInt32(0))
+
+        def children(e, refine, L, L_est, count):
+            """Evaluate both children of e (a 2-step loop, so the leaf and node code is traced once):
+            leaves go straight into L; returns (child, value, error) of each."""
+            def body(k, c, cv, ce, L, L_est, count):
+                kid = child(e, k == 1, refine)
+                v, err = element(kid, refine)
+                is_leaf = refine & (kid < N)
+                first = k == 0
+                c = [dr.select(first, kid, c[0]), dr.select(first, c[1], kid)]
+                cv = [dr.select(first, v, cv[0]), dr.select(first, cv[1], v)]
+                ce = [dr.select(first, err, ce[0]), dr.select(first, ce[1], err)]
+                return (k + 1, c, cv, ce, L + dr.select(is_leaf, v, 0.0), L_est + dr.select(refine, v, 0.0),
+                        count + dr.select(is_leaf, 1.0, 0.0))
+            state = (mi.UInt32(0), [zero, zero], [mi.Color3f(0.0)] * 2, [mi.Float(0.0)] * 2, L, L_est, count)
+            return dr.while_loop(state, lambda k, *rest: refine & (k < 2), body, label='sgreflect_cut_children')[1:]
+
+        def step(e, v, err, known, level, pending, second, done, L, L_est, count):
+            on = active & ~done
+            need = on & ~known                      # a pending child just reached: estimate it
+            v_new, err_new = estimate(e, need)
+            v, err = dr.select(need, v_new, v), dr.select(need, err_new, err)
+            size = count + 1.0 + mi.Float(dr.popcnt(pending)) + pending_roots
+            refine = on & (err > cut_error * _mean(L_est)) & (size < max_cut)
+            accept = on & ~refine
+            L += dr.select(accept, v, 0.0)
+            count += dr.select(accept, 1.0, 0.0)
+            L_est -= dr.select(refine, v, 0.0)
+            kids, vals, errs, L, L_est, count = children(e, refine, L, L_est, count)
+            inner = [refine & (c >= N) for c in kids]
+            # go down to the inner child with the larger error; the other one waits
+            both = inner[0] & inner[1]
+            take_right = (both & (errs[1] > errs[0])) | (~inner[0] & inner[1])
+            down = inner[0] | inner[1]
+            bit = mi.UInt32(1) << level
+            pending = dr.select(both, pending | bit, pending)
+            second = dr.select(both, dr.select(take_right, second & ~bit, second | bit), second)
+            e = dr.select(down, dr.select(take_right, kids[1], kids[0]), e)
+            v = dr.select(down, dr.select(take_right, vals[1], vals[0]), v)
+            err = dr.select(down, dr.select(take_right, errs[1], errs[0]), err)
+            level = dr.select(down, level + 1, level)
+
+            # otherwise go back up to the deepest level with a pending child, and take it
+            up = on & ~down
+            done |= up & (pending == 0)
+            up &= pending != 0
+            target = 31 - dr.lzcnt(pending)
+
+            def climb(e, level):
+                return dr.gather(mi.UInt32, b['node_parent'], e - N, up), level - 1
+            e, level = dr.while_loop((e, level), lambda e, level: up & (level > target), climb,
+                                     label='sgreflect_cut_climb')
+            bit = mi.UInt32(1) << target
+            e = dr.select(up, child(e, (second & bit) != 0, up), e)
+            pending = dr.select(up, pending & ~bit, pending)
+            level = dr.select(up, target + 1, level)
+            return e, v, err, ~up, level, pending, second, done, L, L_est, count
+
+        root = dr.gather(mi.UInt32, b['roots'], r, active)
+        state = dr.while_loop((root, mi.Color3f(0.0), mi.Float(0.0), ~active, zero, zero, zero, ~active,
+                               L, L_est, count), lambda *s: active & ~s[7], step, label='sgreflect_cut')
+        return r + 1, state[8], state[9], state[10]
+
+    _, L, _, count = dr.while_loop((mi.UInt32(0), L, L_est, mi.Float(0.0)),
+                                   lambda r, *rest: active & (r < n_roots), tree_body, label='sgreflect_trees')
+    return L, count

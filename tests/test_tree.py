@@ -1,0 +1,189 @@
+"""The reflector tree and the per-receiver cuts: invariants, the error bound, and agreement with
+brute force (every triangle evaluated exactly), which the path-tracer tests check in turn."""
+import numpy as np
+import pytest
+import drjit as dr
+import mitsuba as mi
+
+from conftest import plane_and_panel, rough_conductor, render, relative_l1, energy_ratio
+from mitsuba_sgreflect import tree as reflector_tree, one_bounce, cut, indirect_pass
+
+
+def _soup(rng, sizes):
+    """Random small triangles in several groups (meshes), each a patch of a wavy surface."""
+    tris, groups = [], []
+    for g, n in enumerate(sizes):
+        c = rng.uniform(-1, 1, (n, 3)) * [1, 0.2, 1] + [3 * g, 0, 0]
+        tris.append(c[:, None, :] + 0.05 * rng.normal(size=(n, 3, 3)))
+        groups.append(np.full(n, g))
+    return np.concatenate(tris), np.concatenate(groups)
+
+
+def test_tree_invariants():
+    rng = np.random.default_rng(3)
+    V, groups = _soup(rng, [50, 300, 1000])
+    tree = reflector_tree.build(V, groups, threshold=200, normal_scale=0.5)
+    N = len(V)
+    # every triangle in exactly one leaf (or loose, for the mesh below the threshold)
+    assert sorted(tree.loose) == list(np.nonzero(groups == 0)[0])
+    leaves = np.concatenate([tree.members(r) for r in tree.roots] + [tree.loose])
+    assert np.array_equal(np.sort(leaves), np.arange(N))
+    # balanced: each tree's depth is ceil(log2 n)
+    for r, n in zip(tree.roots, (300, 1000)):
+        sub = [e - N for e in range(N, N + tree.n_nodes) if set(tree.members(e)) <= set(tree.members(r))]
+        assert tree.depth[sub].max() - tree.depth[r - N] + 1 == int(np.ceil(np.log2(n)))
+        assert len(sub) == n - 1
+    # node statistics equal those recomputed from the node's triangles
+    e1, e2 = V[:, 1] - V[:, 0], V[:, 2] - V[:, 0]
+    cross = np.cross(e1, e2)
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    normal = cross / (2 * area[:, None])
+    cen = V.mean(axis=1)
+    for e in N + rng.choice(tree.n_nodes, 40, replace=False):
+        m = tree.members(e)
+        A = area[m]
+        c = (A[:, None] * cen[m]).sum(0) / A.sum()
+        assert np.isclose(tree.area[e], A.sum())
+        assert np.allclose(tree.centre[e], c)
+        assert np.allclose(tree.area_vector[e], (A[:, None] * normal[m]).sum(0))
+        assert np.allclose(tree.box_lo[e], V[m].min(axis=(0, 1))) and np.allclose(tree.box_hi[e], V[m].max(axis=(0, 1)))
+        # covariance of the area: centroid spread plus each triangle's own (1/12 sum of (v - y)(v - y)^T)
+        d = V[m] - cen[m][:, None, :]
+        own = np.einsum('nki,nkj->nij', d, d) / 12.0
+        off = cen[m] - c
+        cov = np.einsum('n,nij->ij', A, own + off[:, :, None] * off[:, None, :]) / A.sum()
+        assert np.allclose(tree.covariance[e], cov, atol=1e-12)
+        cos = normal[m] @ tree.normal[e]
+        assert np.all(np.arccos(np.clip(cos, -1, 1)) <= tree.cone[e] + 1e-9)
+        assert tree.representative[e] in m
+
+
+def test_node_radiance_and_lobes_aggregate_their_members():
+    rng = np.random.default_rng(4)
+    V, groups = _soup(rng, [400])
+    tree = reflector_tree.build(V, groups, threshold=200, normal_scale=0.5)
+    N, S = len(V), 2
+    radiance = rng.uniform(0, 1, (N, 2, 3))
+    mean, lo, hi = reflector_tree.node_radiance(tree, radiance)
+    axis = rng.normal(size=(N, S, 3)) * 0.1 + [0, 1, 0]
+    axis /= np.linalg.norm(axis, axis=2, keepdims=True)
+    sharp = rng.uniform(5, 500, (N, S))
+    amp = rng.uniform(0, 2, (N, S, 3)) * (rng.uniform(size=(N, S, 1)) > 0.2)   # some members lack a lobe
+    lobes = reflector_tree.node_lobes(tree, amp, axis, sharp)
+    for e in N + rng.choice(tree.n_nodes, 30, replace=False):
+        m = tree.members(e)
+        A = tree.area[m]
+        assert np.allclose(mean[e], np.einsum('n,nij->ij', A, radiance[m]) / A.sum())
+        assert np.allclose(lo[e], radiance[m].min(0)) and np.allclose(hi[e], radiance[m].max(0))
+        for s in range(S):
+            present = amp[m, s].max(axis=1) > 0
+            energy = (A[:, None] * amp[m, s] * reflector_tree.sphere_integral(sharp[m, s])[:, None])[present].sum(0)
+            merged = lobes.amplitude[e, s] * A.sum() * reflector_tree.sphere_integral(lobes.sharpness[e, s])
+            assert np.allclose(merged, energy, rtol=1e-9)
+            assert np.allclose(lobes.amplitude_hi[e, s], amp[m, s].max(0))
+            assert np.allclose(lobes.amplitude_lo[e, s], amp[m, s].min(0))
+            assert np.isclose(lobes.sharpness_lo[e, s], sharp[m, s][present].min())
+            assert np.isclose(lobes.sharpness_hi[e, s], sharp[m, s][present].max())
+            angle = np.arccos(np.clip(axis[m, s][present] @ lobes.axis[e, s], -1, 1))
+            assert np.all(angle <= lobes.cone[e, s] + 1e-9)
+            # members pointing apart make the merged lobe broader than the sharpest member
+            assert lobes.sharpness[e, s] <= sharp[m, s][present].max() + 1e-9
+
+
+def _ball_scene(res):
+    """A glossy tessellated sphere (a few thousand reflector triangles) beside a glossy panel."""
+    s = plane_and_panel(rough_conductor(0.2, "ggx", "Au"), res=res)
+    s["ball"] = {"type": "sphere", "center": [0.5, 0.35, 0.0], "radius": 0.35,
+                 "bsdf": rough_conductor(0.1, "ggx", "Ag")}
+    return mi.load_dict(s)
+
+
+def _columns(a):
+    a = np.array(a)
+    return a.reshape(3, -1).T if a.ndim == 2 and a.shape[0] == 3 else a
+
+
+def test_error_bound_encloses_the_sum_over_the_node():
+    """lo <= sum of the exact values of the node's triangles <= hi (bounds ignore visibility)."""
+    sc = _ball_scene(16)
+    integ = mi.load_dict({"type": "sgreflect", "direct": False, "receiver_visibility": "none"})
+    integ.prepare(sc)
+    data = integ.data
+    N = data.stats["triangles"]
+    assert data.stats["tree_nodes"] > 1000
+    y, x = np.mgrid[0:16, 0:16]
+    ray, _ = indirect_pass._rays(sc.sensors()[0], x.ravel() + 0.5, y.ravel() + 0.5, (16, 16))
+    si = sc.ray_intersect(ray)
+    rec, on = one_bounce.receiver(si, data.buffers, si.is_valid())
+    left, right = np.array(data.buffers["node_left"]), np.array(data.buffers["node_right"])
+
+    def members(e):
+        out, stack = [], [e]
+        while stack:
+            q = stack.pop()
+            if q < N:
+                out.append(q)
+            else:
+                stack += [left[q - N], right[q - N]]
+        return out
+
+    exact = {}
+    def value(t):
+        if t not in exact:
+            exact[t] = _columns(one_bounce.triangle_radiance(sc, si, data, rec, dr.opaque(mi.UInt32, int(t)), on,
+                                                             3, "none"))
+        return exact[t]
+
+    rng = np.random.default_rng(0)
+    checked, inside = 0, 0
+    for e in N + rng.permutation(data.stats["tree_nodes"]):
+        m = members(int(e))
+        if len(m) > 48:
+            continue
+        truth = sum(value(t) for t in m).mean(axis=1)
+        est, lo, hi = (_columns(a).mean(axis=1) for a in
+                       cut.node_estimate(sc, si, data, rec, dr.opaque(mi.UInt32, int(e)), on, "none"))
+        lit = truth > 1e-6
+        checked += int(lit.sum())
+        inside += int((lit & (lo <= truth * 1.01) & (truth <= hi * 1.01)).sum())
+        assert np.all((lo <= est + 1e-7) & (est <= hi + 1e-7))
+        if checked > 1500:
+            break
+    assert checked > 1500
+    assert inside / checked > 0.99
+
+
+@pytest.fixture(scope="module")
+def ball():
+    sc = _ball_scene(24)
+    base = {"type": "sgreflect", "direct": False, "edge_spp": 1}
+    brute = render(sc, {**base, "tree_threshold": 10 ** 9}, 1)
+    return sc, base, brute
+
+
+def test_tree_agrees_with_brute_force(ball):
+    sc, base, brute = ball
+    integ = mi.load_dict(base)
+    img = render(sc, integ, 1)
+    assert integ.data.stats["tree_roots"] >= 1 and integ.data.stats["loose_triangles"] < 10
+    assert relative_l1(img, brute) < 3 * 0.01
+    assert abs(energy_ratio(img, brute) - 1) < 0.03
+    sizes = integ.cut_size_image(sc)
+    assert sizes.max() <= 1000
+    assert sizes[sizes > 0].mean() < 0.6 * integ.data.stats["triangles"]
+
+
+def test_zero_cut_error_reproduces_brute_force(ball):
+    sc, base, brute = ball
+    img = render(sc, {**base, "cut_error": 0.0, "max_cut": 100000}, 1)
+    assert relative_l1(img, brute) < 1e-4
+
+
+def test_tighter_knobs_never_make_the_image_worse(ball):
+    sc, base, brute = ball
+    by_error = [relative_l1(render(sc, {**base, "cut_error": t}, 1), brute) for t in (0.2, 0.05, 0.01, 0.002)]
+    by_size = [relative_l1(render(sc, {**base, "max_cut": n}, 1), brute) for n in (30, 150, 1000)]
+    for errors in (by_error, by_size):
+        assert all(b <= a * 1.05 + 1e-4 for a, b in zip(errors, errors[1:])), errors
+    assert by_error[-1] < 0.5 * by_error[0]
+    assert by_size[-1] < 0.5 * by_size[0]
