@@ -12,13 +12,15 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
+from .device_arrays import to_device
+
 #: Neighbouring pixels whose normals differ by more than this (cosine) mark a crease.
 CREASE_COS = 0.9
 
 
 def _rays(sensor, px, py, size):
     """Camera rays (and their weights) through film positions (px, py) in pixels."""
-    pos = mi.Point2f(mi.Float(px.astype(np.float32)) / size[0], mi.Float(py.astype(np.float32)) / size[1])
+    pos = mi.Point2f(to_device(mi.Float, px) / size[0], to_device(mi.Float, py) / size[1])
     return sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
 
 

@@ -24,6 +24,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import sg
+from .device_arrays import to_device
 
 ALPHA_MIN, ALPHA_MAX, N_ALPHA = 0.005, 1.0, 24
 COS_MIN, N_COS = 0.02, 16
@@ -107,7 +108,7 @@ def table():
 
 @functools.lru_cache(maxsize=None)
 def device_table():
-    return mi.Float(table().ravel())
+    return to_device(mi.Float, table())
 
 
 def correction(model, alpha, cos_theta, ggx):

@@ -21,6 +21,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import geometry, lights, materials, reflected_light, tree as reflector_tree
+from .device_arrays import to_device
 
 log = logging.getLogger("sgreflect")
 
@@ -169,12 +170,12 @@ def prepare(scene, settings: Settings) -> SceneData:
     build_s = time.perf_counter() - timer
 
     # 6. Device buffers.
-    f32 = lambda a: mi.Float(np.ascontiguousarray(a, np.float32).ravel())
-    u32 = lambda a: mi.UInt32(np.ascontiguousarray(a, np.uint32).ravel())
+    f32 = lambda a: to_device(mi.Float, a, np.float32)
+    u32 = lambda a: to_device(mi.UInt32, a, np.uint32)
     b = {}
     V = tris.vertices[order]
     for k in range(3):
-        b[f'v{k}'] = mi.Float64(V[:, k].ravel())
+        b[f'v{k}'] = to_device(mi.Float64, V[:, k], np.float64)
     b['normal'] = f32(fn[order])
     b['bulge'] = f32(tris.bulge[order])
     b['tri_diffuse_eta'] = f32(table['diffuse_eta'][tri_mat[order]])
@@ -231,7 +232,7 @@ def _receiver_table(keys, table):
         full = np.zeros((size,) + arr.shape[1:], np.float32)
         for key, idx in keys.items():
             full[key] = arr[idx]
-        out['mat_' + name] = mi.Float(full.ravel())
+        out['mat_' + name] = to_device(mi.Float, full)
     return out
 
 
