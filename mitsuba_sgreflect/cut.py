@@ -131,11 +131,10 @@ def _mask_integral(V, axis, sharpness):
     return V.mask_scale * sg.sg_inner_product(axis, sharpness, V.r, V.mask_sharpness)
 
 
-def _visible(scene, si, b, n, V, visibility, active):
-    """1 or 0: a shadow ray toward the centroid of the node's representative triangle."""
+def _visible(scene, si, b, t, visibility, active):
+    """1 or 0: a shadow ray toward the centroid of triangle t (the node's representative)."""
     if visibility == 'none':
         return dr.select(active, 1.0, 0.0)
-    t = dr.gather(mi.UInt32, b['node_representative'], n, active)
     c = sum((mi.Point3f(dr.gather(mi.Point3d, b[f'v{k}'], t, active)) for k in range(3)), mi.Point3f(0.0)) / 3.0
     normal = dr.gather(mi.Vector3f, b['normal'], t, active)
     lift = normal * (dr.sign(dr.dot(si.p - c, normal)) * dr.gather(mi.Float, b['bulge'], t, active))
@@ -148,6 +147,7 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
     b, fx = data.buffers, data.effects
     n = e - data.n_triangles
     V = _view(b, n, rec, active)
+    rep = dr.gather(mi.UInt32, b['node_representative'], n, active)
     est, lo_sum, hi_sum = mi.Color3f(0.0), mi.Color3f(0.0), mi.Color3f(0.0)
     diffuse_w = rec.diffuse_factor(V.r)
     H, H_hi = rec.glossy_factor(V.r), rec.glossy_factor(V.w_hi)
@@ -165,7 +165,7 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
     if fx['diffuse_diffuse'] or fx['diffuse_glossy']:
         side = lambda name: [dr.gather(mi.Color3f, b[f'radiance_{name}{s}'], e, active) for s in ('', '_lo', '_hi')]
         (mf, lf, hf), (mb, lb, hb) = side('front'), side('back')
-        eta = dr.gather(mi.Float, b['tri_diffuse_eta'], dr.gather(mi.UInt32, b['node_representative'], n, active), active)
+        eta = dr.gather(mi.Float, b['tri_diffuse_eta'], rep, active)
         Ld = dr.select(V.front, mf, mb) * transmission(dr.abs(dr.dot(V.r, dr.gather(mi.Vector3f, b['node_normal'], n, active))), eta)
         Ld_hi = dr.maximum(dr.select(V.front_possible, hf, 0.0), dr.select(V.back_possible, hb, 0.0))
         Ld_lo_omega = dr.select(V.front_certain, lf * V.omega_lo_front, 0.0) + \
@@ -219,7 +219,7 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
         _, est, lo_sum, hi_sum = dr.while_loop((mi.UInt32(0), est, lo_sum, hi_sum),
                                                lambda s, *rest: active & (s < data.n_slots), body,
                                                labels=('s', 'est', 'lo', 'hi'), label='sgreflect_node_slots')
-    est *= _visible(scene, si, b, n, V, visibility, active & dr.any(est > 0))
+    est *= _visible(scene, si, b, rep, visibility, active & dr.any(est > 0))
     return est, lo_sum, hi_sum
 
 

@@ -161,8 +161,7 @@ def prepare(scene, settings: Settings) -> SceneData:
     amplitude[rows], axis[rows], sharpness[rows] = refl.lobe_amplitude, refl.lobe_axis, refl.lobe_sharpness
 
     timer = time.perf_counter()
-    bb = scene.bbox()
-    diag = float(np.linalg.norm(np.array(bb.max, np.float64) - np.array(bb.min, np.float64)))
+    diag = _scene_diagonal(scene)
     tree = reflector_tree.build(tris.vertices[order], np.where(in_tree[order], tri_group[order], -1 - np.arange(N)),
                                 settings.tree_threshold, TREE_NORMAL_SCALE * diag)
     radiance = reflector_tree.node_radiance(tree, refl.diffuse[order])
@@ -192,11 +191,7 @@ def prepare(scene, settings: Settings) -> SceneData:
     M = tree.n_nodes
     node = slice(N, N + M)
     b['node_left'], b['node_right'] = u32(tree.left), u32(tree.right)
-    parent = np.zeros(M, np.int64)
-    inner = lambda c: c >= N
-    parent[tree.left[inner(tree.left)] - N] = N + np.nonzero(inner(tree.left))[0]
-    parent[tree.right[inner(tree.right)] - N] = N + np.nonzero(inner(tree.right))[0]
-    b['node_parent'] = u32(parent)
+    b['node_parent'] = u32(tree.parents())
     b['node_centre'] = f32(tree.centre[node])
     b['node_area'] = f32(tree.area[node])
     b['node_area_vector'] = f32(tree.area_vector[node])
@@ -236,6 +231,12 @@ def _receiver_table(keys, table):
     return out
 
 
+def _scene_diagonal(scene):
+    """Length of the diagonal of the scene's bounding box."""
+    bb = scene.bbox()
+    return float(np.linalg.norm(np.array(bb.max, np.float64) - np.array(bb.min, np.float64)))
+
+
 def _light_distance(scene, centroids, emitters):
     """Distance from each point to the nearest reflecting light (inf for directional lights)."""
     d = np.full(len(centroids), np.inf)
@@ -261,8 +262,7 @@ def _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warne
     """
     lit = lights.facing_any_light(scene, tris, table['twosided'][tri_mat] > 0)
     tris, tri_mat = tris.select(lit), tri_mat[lit]
-    bb = scene.bbox()
-    diag = float(np.linalg.norm(np.array(bb.max, np.float64) - np.array(bb.min, np.float64)))
+    diag = _scene_diagonal(scene)
     alpha = table['alpha'][tri_mat]
     glossy = table['specular'][tri_mat].max(axis=1) > 0
     t = np.clip((alpha - 0.1) / 0.4, 0.0, 1.0)

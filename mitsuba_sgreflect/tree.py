@@ -43,6 +43,14 @@ class Tree:
     def n_nodes(self):
         return len(self.left)
 
+    def parents(self):
+        """(M,) element index of each inner node's parent (0 for the roots, which have none)."""
+        parent = np.zeros(self.n_nodes, np.int64)
+        for kids in (self.left, self.right):
+            inner = kids >= self.n_triangles
+            parent[kids[inner] - self.n_triangles] = self.n_triangles + np.nonzero(inner)[0]
+        return parent
+
     def members(self, element):
         """Triangle indices under one element (recursive; for tests and checks)."""
         out, stack = [], [element]

@@ -33,6 +33,12 @@ def test_tree_invariants():
         sub = [e - N for e in range(N, N + tree.n_nodes) if set(tree.members(e)) <= set(tree.members(r))]
         assert tree.depth[sub].max() - tree.depth[r - N] + 1 == int(np.ceil(np.log2(n)))
         assert len(sub) == n - 1
+    # parent pointers lead back from every inner child
+    parent = tree.parents()
+    for n in range(tree.n_nodes):
+        for c in (tree.left[n], tree.right[n]):
+            if c >= N:
+                assert parent[c - N] == N + n
     # node statistics equal those recomputed from the node's triangles
     e1, e2 = V[:, 1] - V[:, 0], V[:, 2] - V[:, 0]
     cross = np.cross(e1, e2)
