@@ -29,6 +29,7 @@ import mitsuba as mi
 
 from . import sg
 from .reflected_light import transmission
+from .visibility import raytrace, receiver as receiver_visibility
 
 #: Upper bound of the solid angle for a receiver inside a node's bounding sphere: large but
 #: finite, so that a zero factor next to it still gives 0 (inf x 0 would be NaN).
@@ -131,16 +132,6 @@ def _mask_integral(V, axis, sharpness):
     return V.mask_scale * sg.sg_inner_product(axis, sharpness, V.r, V.mask_sharpness)
 
 
-def _visible(scene, si, b, t, visibility, active):
-    """1 or 0: a shadow ray toward the centroid of triangle t (the node's representative)."""
-    if visibility == 'none':
-        return dr.select(active, 1.0, 0.0)
-    c = sum((mi.Point3f(dr.gather(mi.Point3d, b[f'v{k}'], t, active)) for k in range(3)), mi.Point3f(0.0)) / 3.0
-    normal = dr.gather(mi.Vector3f, b['normal'], t, active)
-    lift = normal * (dr.sign(dr.dot(si.p - c, normal)) * dr.gather(mi.Float, b['bulge'], t, active))
-    return dr.select(active & ~scene.ray_test(si.spawn_ray_to(c + lift), active), 1.0, 0.0)
-
-
 def node_estimate(scene, si, data, rec, e, active, visibility):
     """Estimate, lower and upper bound (Color3f each) of the light of inner node element e.
     The bounds ignore visibility; the estimate is clamped into them, then visibility applied."""
@@ -219,7 +210,12 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
         _, est, lo_sum, hi_sum = dr.while_loop((mi.UInt32(0), est, lo_sum, hi_sum),
                                                lambda s, *rest: active & (s < data.n_slots), body,
                                                labels=('s', 'est', 'lo', 'hi'), label='sgreflect_node_slots')
-    est *= _visible(scene, si, b, rep, visibility, active & dr.any(est > 0))
+    def target():
+        """A shadow ray toward the centroid of the node's representative triangle."""
+        c = sum((mi.Point3f(dr.gather(mi.Point3d, b[f'v{k}'], rep, active)) for k in range(3)), mi.Point3f(0.0)) / 3.0
+        return [raytrace.lifted(c, dr.gather(mi.Vector3f, b['normal'], rep, active),
+                                dr.gather(mi.Float, b['bulge'], rep, active), si.p)]
+    est *= receiver_visibility(scene, si, rec.n, b, e, target, visibility, active & dr.any(est > 0))
     return est, lo_sum, hi_sum
 
 

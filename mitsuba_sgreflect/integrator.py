@@ -6,11 +6,9 @@ import mitsuba as mi
 import numpy as np
 
 from . import indirect_pass, one_bounce, scene_data
+from .visibility import LIGHT_MODES, RECEIVER_MODES
 
 log = logging.getLogger("sgreflect")
-
-VISIBILITY_MODES = ("raytrace", "none")
-LATER_MODES = {"vsm": "light_visibility", "ism": "receiver_visibility"}
 
 # name: (type, default, check, message) -- the order is the docstring's.
 PROPERTIES = {
@@ -21,12 +19,13 @@ PROPERTIES = {
     "cut_error": (float, 0.01, lambda v: v >= 0, "must be >= 0"),
     "max_cut": (int, 1000, lambda v: v >= 1, "must be >= 1"),
     "tree_threshold": (int, 200, lambda v: v >= 1, "must be >= 1"),
-    "light_visibility": (str, "raytrace", None, ""),
-    "receiver_visibility": (str, "raytrace", None, ""),
+    "light_visibility": (str, "raytrace", lambda v: v in LIGHT_MODES, f"is unknown; use one of {LIGHT_MODES}"),
+    "receiver_visibility": (str, "raytrace", lambda v: v in RECEIVER_MODES,
+                            f"is unknown; use one of {RECEIVER_MODES}"),
     "vsm_samples": (int, 16, lambda v: v >= 1, "must be >= 1"),
     "vsm_resolution": (int, 512, lambda v: v >= 8, "must be >= 8"),
     "vpl_count": (int, 200, lambda v: v >= 1, "must be >= 1"),
-    "ism_resolution": (int, 64, lambda v: v >= 4, "must be >= 4"),
+    "ism_resolution": (int, 64, lambda v: v >= 4 and v & (v - 1) == 0, "must be a power of two >= 4"),
     "effects": (str, "auto", None, ""),
     "area_samples": (int, 16, lambda v: v >= 1, "must be >= 1"),
     "edge_spp": (int, 16, lambda v: v >= 1, "must be >= 1"),
@@ -48,12 +47,6 @@ def read_properties(props):
         if check is not None and not check(value):
             raise ValueError(f"sgreflect: property '{name}' = {value!r} {msg}")
         out[name] = value
-    for name in ("light_visibility", "receiver_visibility"):
-        v = out[name]
-        if v in LATER_MODES and LATER_MODES[v] == name:
-            raise ValueError(f"sgreflect: {name}='{v}' is not available yet; use one of {VISIBILITY_MODES}")
-        if v not in VISIBILITY_MODES:
-            raise ValueError(f"sgreflect: unknown {name} '{v}'; use one of {VISIBILITY_MODES}")
     if out["effects"] != "auto":
         scene_data.parse_effects(out["effects"])
     return out
@@ -122,20 +115,29 @@ def make_integrator_class():
              reflector tree; smaller ones are evaluated triangle by triangle. (Default: 200)
          * - light_visibility
            - |string|
-           - Light -> reflector visibility: ``raytrace`` (shadow rays from ``vsm_samples``
-             points per triangle) or ``none``. (Default: raytrace)
+           - Light -> reflector visibility, at ``vsm_samples`` points per reflector triangle:
+             ``raytrace`` (a shadow ray from each), ``vsm`` (variance shadow maps from the
+             lights, built only for lights that probe rays find can be blocked) or ``none``.
+             (Default: raytrace)
          * - receiver_visibility
            - |string|
            - Reflector -> receiver visibility: ``raytrace`` (the fraction of 4 shadow rays,
-             toward each reflector triangle's centroid and vertices, that arrive) or ``none``.
+             toward each reflector triangle's centroid and vertices, that arrive; one toward a
+             tree node's representative triangle), ``ism`` (imperfect shadow maps of
+             ``vpl_count`` virtual point lights on the reflectors, three blended per triangle or
+             node; skipped where probe rays find nothing can block) or ``none``.
              (Default: raytrace)
          * - vsm_samples
            - |int|
            - Points per reflector triangle at which light visibility is tested. (Default: 16)
-         * - vsm_resolution, vpl_count, ism_resolution
+         * - vsm_resolution
            - |int|
-           - Shadow-map settings, reserved for the VSM/ISM visibility modes.
-             (Defaults: 512, 200, 64)
+           - Texels per side of each variance shadow map (a cube map face for point and area
+             lights). (Default: 512)
+         * - vpl_count, ism_resolution
+           - |int|
+           - Virtual point lights of the imperfect shadow maps, and texels per side of each of
+             their two paraboloid maps (a power of two). (Defaults: 200, 64)
          * - effects
            - |string|
            - ``auto`` (the terms the scene's materials and lights call for), ``all``, ``none``, or
@@ -167,10 +169,6 @@ def make_integrator_class():
             # opaque, so that changing them does not compile the kernel again
             self._cut_error = dr.opaque(mi.Float, self.opts["cut_error"])
             self._max_cut = dr.opaque(mi.Float, self.opts["max_cut"])
-            for name in ("vsm_resolution", "vpl_count", "ism_resolution"):
-                if name in props:
-                    log.warning("sgreflect: '%s' has no effect yet (shadow maps and VPLs are not "
-                                "implemented)", name)
 
         def properties(self):
             """The properties as a dict for mi.load_dict, e.g. to build a variant of this integrator."""
@@ -182,6 +180,10 @@ def make_integrator_class():
             if scene is self._scene and fp == self._fingerprint:
                 return
             settings = scene_data.Settings(light_visibility=self.opts["light_visibility"],
+                                           receiver_visibility=self.opts["receiver_visibility"],
+                                           vsm_resolution=self.opts["vsm_resolution"],
+                                           vpl_count=self.opts["vpl_count"],
+                                           ism_resolution=self.opts["ism_resolution"],
                                            area_samples=self.opts["area_samples"],
                                            visibility_samples=self.opts["vsm_samples"],
                                            max_triangles=self.opts["max_triangles"],
@@ -229,7 +231,7 @@ def make_integrator_class():
             valid = mi.Bool(active) & si.is_valid()
             rec, on = one_bounce.receiver(si, self.data.buffers, valid)
             L, size = one_bounce.indirect(scene, si, self.data, rec, on, self.opts["pieces"],
-                                          self.opts["receiver_visibility"], self._cut_error, self._max_cut)
+                                          self.data.receiver_visibility, self._cut_error, self._max_cut)
             shape = dr.select(valid, dr.reinterpret_array(mi.UInt32, si.shape), 0xFFFFFFFF)
             return dr.select(dr.isfinite(L), L, 0.0), shape, dr.select(valid, si.n, 0.0), valid, size
 

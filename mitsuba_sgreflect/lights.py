@@ -15,13 +15,16 @@ direct integrator would see there:
   (logged by the integrator).
 
 Visibility toward each light sample is the fraction of ``points`` (stratified points on the
-triangle) whose shadow ray reaches the sample (``raytrace``), or 1 (``none``).
+triangle) whose shadow ray reaches the sample (``raytrace``), the mean of a variance shadow map
+of the sample over them (``vsm``; ``visibility.vsm``), or 1 (``none``).
 """
 from dataclasses import dataclass
 
 import numpy as np
 import drjit as dr
 import mitsuba as mi
+
+from .visibility import plan, raytrace, vsm
 
 
 @dataclass
@@ -67,12 +70,14 @@ def sample_emitter(emitter, points, normals, uv):
     return emitter.sample_direction(it, mi.Point2f(*np.tile(uv, (N, 1)).T.astype(np.float32)))
 
 
-def incident_light(scene, centroids, face_normals, vis_points, bulge, area_samples, visibility):
+def incident_light(scene, centroids, face_normals, vis_points, bulge, area_samples, visibility,
+                   vsm_resolution=512):
     """Light at each triangle from every reflecting emitter.
 
-    centroids, face_normals: (N, 3); vis_points: (N, S, 3) points on each triangle used for the
-    shadow rays, which start `bulge` (N,) off the facet toward the light (see Triangles.bulge);
-    visibility: 'raytrace' or 'none'.
+    centroids, face_normals: (N, 3); vis_points: (N, S, 3) points on each triangle at which light
+    visibility is tested, lifted `bulge` (N,) off the facet toward the light (see Triangles.bulge);
+    visibility: 'raytrace' (a shadow ray from every point), 'vsm' (variance shadow maps of
+    `vsm_resolution`, built only for lights that probe rays find can be blocked) or 'none'.
     """
     N = len(centroids)
     rows = []
@@ -89,10 +94,20 @@ def incident_light(scene, centroids, face_normals, vis_points, bulge, area_sampl
             pdf = np.broadcast_to(np.asarray(ds.pdf.numpy(), np.float64).reshape(-1), (N * K,))
             # A sample stands for 1/(K pdf) sr of the light; an SG with that integral has lambda = 2 pi K pdf.
             inv_lambda = np.where(pdf > 0, 1.0 / (2 * np.pi * K * np.maximum(pdf, 1e-30)), 0.0)
-        if visibility == 'raytrace':
-            vis = _visible_fraction(scene, vis_points, face_normals, bulge, target, centroids, K,
-                                    mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection))
-            E = E * vis[:, None]
+        if visibility != 'none':
+            directional = mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection)
+            p, n, tgt = _shadow_rays(vis_points, face_normals, bulge, target, centroids, K, directional)
+            if visibility == 'raytrace':
+                vis = raytrace.unblocked(scene, p.reshape(-1, 3), n.reshape(-1, 3), tgt.reshape(-1, 3))
+                E = E * vis.reshape(N * K, -1).mean(axis=1)[:, None]
+            elif plan.light_can_be_blocked(scene, index, emitter, p, n, tgt):
+                normals = _rows(ds.n, N * K)
+                ref = np.argmin(np.linalg.norm(centroids - centroids.mean(axis=0), axis=1))
+                maps = vsm.light_maps(scene, emitter, target.reshape(N, K, 3)[ref],
+                                      normals.reshape(N, K, 3)[ref], vsm_resolution)
+                vis = np.stack([maps[k].visibility(p[k::K].reshape(-1, 3)).reshape(N, -1).mean(axis=1)
+                                for k in range(K)], axis=1)
+                E = E * vis.reshape(N * K)[:, None]
         E = np.where(np.isfinite(E), E, 0.0)
         if K > 1:
             d, E, inv_lambda = _merge_samples(d.reshape(N, K, 3), E.reshape(N, K, 3),
@@ -156,20 +171,16 @@ def _rows(v, n):
     return np.broadcast_to(a, (n, 3)).copy()
 
 
-def _visible_fraction(scene, vis_points, face_normals, bulge, target, centroids, K, directional):
-    """Fraction of each triangle's S points that see the light sample (shadow rays)."""
-    N, S = vis_points.shape[:2]
+def _shadow_rays(vis_points, face_normals, bulge, target, centroids, K, directional):
+    """Shadow rays from each triangle's points toward each of its K light samples, row-major
+    (triangle, sample): starts (N*K, S, 3) lifted off the facet toward the light, the facet
+    normals there, and the ends (a distant light: the same direction from every point)."""
+    S = vis_points.shape[1]
     p = np.repeat(vis_points, K, axis=0)                       # (N*K, S, 3)
-    if directional:   # a distant light: the same direction from every point
+    if directional:
         tgt = p + (target - np.repeat(centroids, K, axis=0))[:, None, :]
     else:
         tgt = np.repeat(target[:, None, :], S, axis=1)
     n = np.repeat(np.repeat(face_normals, K, axis=0)[:, None, :], S, axis=1)
     side = np.sign(np.einsum('nsj,nsj->ns', tgt - p, n))[..., None]
-    p = p + n * side * np.repeat(bulge, K)[:, None, None]
-    it = dr.zeros(mi.Interaction3f, N * K * S)
-    it.p = mi.Point3f(*p.reshape(-1, 3).T.astype(np.float32))
-    it.n = mi.Normal3f(*n.reshape(-1, 3).T.astype(np.float32))
-    ray = it.spawn_ray_to(mi.Point3f(*tgt.reshape(-1, 3).T.astype(np.float32)))
-    blocked = np.asarray(scene.ray_test(ray).numpy(), bool).reshape(N * K, S)
-    return 1.0 - blocked.mean(axis=1)
+    return p + n * side * np.repeat(bulge, K)[:, None, None], n, tgt

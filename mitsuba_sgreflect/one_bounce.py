@@ -24,6 +24,7 @@ import mitsuba as mi
 
 from . import cut, lobe_energy, sg, triangle
 from .reflected_light import transmission
+from .visibility import raytrace, receiver as receiver_visibility
 
 COS_EPS = 1e-4
 
@@ -107,7 +108,7 @@ class _Reflector:
     """One reflector triangle as seen from the receivers (world space, Float64 vertices)."""
     a: list             # vertices minus the receiver position (mi.Vector3d)
     centroid: mi.Point3f
-    targets: list       # where the shadow rays toward the triangle end (see VIS_TOWARD_VERTEX)
+    targets: object     # () -> where the shadow rays toward the triangle end (see VIS_TOWARD_VERTEX)
     normal: mi.Vector3f
     w: mi.Vector3f      # omega*: unit direction from the receiver to the centroid
     cos_radius: mi.Float  # cosine of the angular radius of the triangle seen from the receiver
@@ -128,11 +129,12 @@ def _reflector(buffers, i, x, p, active):
                                          dr.squared_norm(v[2] - centroid))))
     sin_r = dr.minimum(radius / dr.maximum(dist, 1e-30), 1.0)
     h = -dr.dot(d, normal)
-    # Shadow-ray targets: the centroid and a point toward each vertex, lifted off a tessellated
-    # curved surface by its bulge (toward the receiver's side).
-    lift = normal * (dr.sign(h) * dr.gather(mi.Float, buffers['bulge'], i, active))
-    targets = [centroid_f + lift] + [mi.Point3f(VIS_TOWARD_VERTEX * vk + (1.0 - VIS_TOWARD_VERTEX) * centroid) + lift
-                                     for vk in v]
+
+    def targets():
+        """The centroid and a point toward each vertex, lifted off a curved surface's facet."""
+        bulge = dr.gather(mi.Float, buffers['bulge'], i, active)
+        points = [centroid_f] + [mi.Point3f(VIS_TOWARD_VERTEX * vk + (1.0 - VIS_TOWARD_VERTEX) * centroid) for vk in v]
+        return [raytrace.lifted(q, normal, bulge, p) for q in points]
     return _Reflector(a=a, centroid=centroid_f, targets=targets, normal=normal, w=d / dr.maximum(dist, 1e-30),
                       cos_radius=dr.safe_sqrt(1.0 - sin_r * sin_r), height=h,
                       off_plane=dr.abs(h) > 1e-5 * dist)
@@ -169,18 +171,6 @@ def _peak_direction(T, axis, sharpness):
     return dr.normalize(T.w * dr.cos(step) + turn * dr.sin(step))
 
 
-def _visible(scene, si, T, visibility, active):
-    """Reflector -> receiver visibility: the fraction of 4 shadow rays (toward the centroid and
-    toward each vertex) that reach the triangle; 0 or 1 would make partly hidden large triangles
-    blink on and off across a receiver."""
-    if visibility == 'none':
-        return dr.select(active, 1.0, 0.0)
-    seen = mi.Float(0.0)
-    for target in T.targets:
-        seen += dr.select(active & ~scene.ray_test(si.spawn_ray_to(target), active), 0.25, 0.0)
-    return seen
-
-
 def _sg_integral(T, axis, sharpness, pieces, active):
     """S_T for the lanes in `active` (Float32 result); a real branch, so whole skipped packets cost nothing."""
     return dr.if_stmt((mi.Vector3d(axis), mi.Float64(sharpness)), active,
@@ -203,7 +193,7 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
 
     def visibility_for(seen, need):
         need &= seen < 0
-        return dr.select(need, _visible(scene, si, T, visibility, need), seen)
+        return dr.select(need, receiver_visibility(scene, si, rec.n, b, t, T.targets, visibility, need), seen)
 
     L = mi.Color3f(0.0)
     if fx['diffuse_diffuse'] or fx['diffuse_glossy']:

@@ -22,6 +22,7 @@ import mitsuba as mi
 
 from . import geometry, lights, materials, reflected_light, tree as reflector_tree
 from .device_arrays import to_device
+from .visibility import ism, plan
 
 log = logging.getLogger("sgreflect")
 
@@ -41,6 +42,10 @@ TREE_NORMAL_SCALE = 1.0 / 8.0
 class Settings:
     """The integrator properties that the pre-render step uses."""
     light_visibility: str = "raytrace"
+    receiver_visibility: str = "raytrace"
+    vsm_resolution: int = 512
+    vpl_count: int = 200
+    ism_resolution: int = 64
     area_samples: int = 16
     visibility_samples: int = 16
     max_triangles: int = 5000
@@ -54,8 +59,10 @@ class SceneData:
 
     Elements 0..n_triangles-1 are the reflector triangles, the first n_loose of them outside any
     tree; elements from n_triangles on are the tree's inner nodes (``tree``). Every triangle and
-    node has n_slots lobe slots, one per (light, NDF lobe, side) that occurs in the scene."""
+    node has n_slots lobe slots, one per (light, NDF lobe, side) that occurs in the scene.
+    receiver_visibility is the mode the kernel uses ('none' where the scene needs none)."""
     effects: dict
+    receiver_visibility: str = "none"
     n_triangles: object = None
     n_loose: object = None
     n_roots: int = 0
@@ -131,8 +138,10 @@ def prepare(scene, settings: Settings) -> SceneData:
     vis_points = np.einsum('sk,nkj->nsj', bary, tris.vertices)
     # Pull the shadow-ray origins a hair inside the triangle so that they never sit on an edge.
     vis_points = 0.999 * vis_points + 0.001 * cen[:, None, :]
+    timer = time.perf_counter()
     incident = lights.incident_light(scene, cen, fn, vis_points, tris.bulge, settings.area_samples,
-                                     settings.light_visibility)
+                                     settings.light_visibility, settings.vsm_resolution)
+    light_s = time.perf_counter() - timer
     refl = reflected_light.reflected_light(fn, sn, tri_mat, incident, table)
 
     # Triangles that send out no diffuse light are skipped by the diffuse loop.
@@ -167,6 +176,12 @@ def prepare(scene, settings: Settings) -> SceneData:
     radiance = reflector_tree.node_radiance(tree, refl.diffuse[order])
     lobes = reflector_tree.node_lobes(tree, amplitude, axis, sharpness)
     build_s = time.perf_counter() - timer
+
+    timer = time.perf_counter()
+    receiver_visibility, ism_buffers = _receiver_visibility(
+        scene, settings, tris.select(order), tree,
+        ism.placement_weights(tris.areas[order], refl.diffuse[order], amplitude, sharpness), diag)
+    ism_s = time.perf_counter() - timer
 
     # 6. Device buffers.
     f32 = lambda a: to_device(mi.Float, a, np.float32)
@@ -204,19 +219,36 @@ def prepare(scene, settings: Settings) -> SceneData:
     b['node_representative'] = u32(tree.representative[node])
     b['roots'] = u32(tree.roots)
     b.update(_receiver_table(keys, table))
+    b.update(ism_buffers)
     dr.eval(*b.values())
 
     n_loose = len(tree.loose)
     stats = dict(input_triangles=n_input, triangles=N, loose_triangles=n_loose,
                  diffuse_triangles=int(lit.sum()), lobes=len(refl.lobe_triangle), slots=S,
                  emitters=len(emitters), tree_nodes=M, tree_roots=len(tree.roots),
-                 tree_depth=int(tree.depth.max(initial=-1)) + 1, tree_build_s=build_s)
+                 tree_depth=int(tree.depth.max(initial=-1)) + 1, tree_build_s=build_s,
+                 light_s=light_s, ism_s=ism_s)
     log.info("sgreflect: %d reflector triangles (%d before subdivision), %d diffusely lit, "
              "%d glossy lobes from %d emitters; %d in %d trees (%d nodes, depth %d, built in %.2f s)",
              N, n_input, stats['diffuse_triangles'], stats['lobes'], len(emitters), N - n_loose,
              len(tree.roots), M, stats['tree_depth'], build_s)
-    return SceneData(effects=effects, n_triangles=dr.opaque(mi.UInt32, N), n_loose=dr.opaque(mi.UInt32, n_loose),
+    return SceneData(effects=effects, receiver_visibility=receiver_visibility, n_triangles=dr.opaque(mi.UInt32, N), n_loose=dr.opaque(mi.UInt32, n_loose),
                      n_roots=len(tree.roots), n_slots=dr.opaque(mi.UInt32, S), buffers=b, stats=stats)
+
+
+def _receiver_visibility(scene, settings, tris, tree, weights, diag):
+    """The kernel's reflector -> receiver visibility mode and its buffers: for 'ism', imperfect
+    shadow maps where probe rays find that something can block (else 'none')."""
+    if settings.receiver_visibility != 'ism':
+        return settings.receiver_visibility, {}
+    sampler = ism.SurfaceSampler(scene, diag)
+    rng = np.random.default_rng(1)
+    x, n = sampler.sample(plan.RECEIVER_PROBES, rng)
+    y = ism.place_vpls(tris, weights, plan.RECEIVER_PROBES, ism.LIFT * diag, rng)
+    if not plan.receivers_can_be_blocked(scene, x, n, y.position, y.frame[:, 2], y.lift):
+        return 'none', {}
+    return 'ism', ism.build(scene, sampler, tris, weights, tree.centre, tree.normal, settings.vpl_count,
+                            settings.ism_resolution, TREE_NORMAL_SCALE * diag, diag)
 
 
 def _receiver_table(keys, table):

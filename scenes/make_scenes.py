@@ -11,6 +11,9 @@ Scenes:
                                            light at 45° elevation; the triangle's reflection
                                            throws light onto the plane in view.
   glossy_ring                              a gold half-cylinder band on a plane: the ring caustic.
+  glossy_ring_blocked                      the same with a grey post inside the band that shadows
+                                           part of the band from the light and part of the
+                                           caustic from the band (both visibility terms matter).
   cornell_glossy                           a Cornell box with a tilted rough-silver panel that
                                            throws a glossy light patch onto the green wall.
 """
@@ -123,7 +126,7 @@ def seminar_triangle(kind):
     return xml
 
 
-def glossy_ring():
+def glossy_ring(post=False):
     xml = HEADER.format(fov=38, origin="0, 3.4, 2.6", target="0, 0, -0.3")
     xml += FLOOR.format(half=3)
     xml += """
@@ -140,9 +143,20 @@ def glossy_ring():
         <point name="position" x="0" y="1.6" z="5.0"/>
         <rgb name="intensity" value="80, 80, 80"/>
     </emitter>
-</scene>
 """
-    return xml
+    if post:
+        xml += """
+    <shape type="cube" id="post">
+        <transform name="to_world">
+            <scale x="0.08" y="0.3" z="0.08"/>
+            <translate x="0.2" y="0.3" z="-0.35"/>
+        </transform>
+        <bsdf type="diffuse">
+            <rgb name="reflectance" value="0.3, 0.3, 0.3"/>
+        </bsdf>
+    </shape>
+"""
+    return xml + "</scene>\n"
 
 
 def _rect(name, transform, bsdf_ref, extra=""):
@@ -201,6 +215,7 @@ def main():
     write_ply(HERE / "half_ring.ply", *half_ring())
     scenes = {f"seminar_triangle_{k}.xml": seminar_triangle(k) for k in TRIANGLE_BSDFS}
     scenes["glossy_ring.xml"] = glossy_ring()
+    scenes["glossy_ring_blocked.xml"] = glossy_ring(post=True)
     scenes["cornell_glossy.xml"] = cornell_glossy()
     for name, xml in scenes.items():
         (HERE / name).write_text(xml)

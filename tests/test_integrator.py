@@ -86,7 +86,8 @@ def test_registration_follows_variant():
 @pytest.mark.parametrize("props, message", [
     ({"pieces": 7}, "pieces"),
     ({"light_visibility": "shadowmap"}, "light_visibility"),
-    ({"receiver_visibility": "ism"}, "not available yet"),
+    ({"receiver_visibility": "vsm"}, "receiver_visibility"),
+    ({"ism_resolution": 48}, "power of two"),
     ({"effects": "diffuse_diffuse,caustics"}, "caustics"),
     ({"edge_spp": 0}, "edge_spp"),
     ({"cut_error": -0.5}, "cut_error"),
