@@ -1,8 +1,9 @@
-"""Command line: ``sgreflect render | compare | demo`` (also ``python -m mitsuba_sgreflect``).
+"""Command line: ``sgreflect render | compare | demo | bench`` (also ``python -m mitsuba_sgreflect``).
 
   sgreflect render SCENE.xml -o out.exr [--spp N] [--variant V] [-D name=value ...]
   sgreflect compare SCENE.xml [--ref-spp N] [--out DIR] [--cache DIR] [--variant V] [-D ...]
   sgreflect demo [--quick] [--out DIR] [--cache DIR] [--variant V]
+  sgreflect bench [--quick] [--scenes NAME ...] [--out DIR] [--cache DIR] [--variant V] [--no-balance]
 
 ``-D name=value`` are XML substitutions (``<default name=...>``), e.g. ``-D resx=64``. The
 variant is the one importing the package chose (cuda_ad_rgb if it works, else llvm_ad_rgb)
@@ -92,10 +93,20 @@ def cmd_demo(args):
                  {"resx": res, "resy": res}, args.variant, 0.0, not args.no_balance)
 
 
+def cmd_bench(args):
+    from . import accuracy_benchmark
+    mi = _set_variant(args.variant)
+    print(f"[sgreflect] accuracy against time ({mi.variant()}, reference cache {args.cache})")
+    command = " ".join(["sgreflect bench", *(["--quick"] if args.quick else []),
+                        *(["--scenes", *args.scenes] if args.scenes else [])])
+    accuracy_benchmark.bench(args.quick, args.scenes, args.out, args.cache, not args.no_balance,
+                             command)
+
+
 def parser():
     p = argparse.ArgumentParser(prog="sgreflect", description="Render with the SG one-bounce "
                                 "integrator and compare it with Mitsuba's path tracer.")
-    sub = p.add_subparsers(dest="command", metavar="{render,compare,demo}", required=True)
+    sub = p.add_subparsers(dest="command", metavar="{render,compare,demo,bench}", required=True)
 
     def common(q):
         q.add_argument("--variant", help="Mitsuba variant (default: cuda_ad_rgb if it works, "
@@ -131,6 +142,21 @@ def parser():
     d.add_argument("--quick", action="store_true", help="smaller image and reference (< 1 min)")
     common(d)
     d.set_defaults(func=cmd_demo)
+
+    b = sub.add_parser("bench", help="accuracy against time: sgreflect's knobs, the path tracer "
+                       "and a VPL baseline on every shipped scene")
+    b.add_argument("--quick", action="store_true", help="32x32 images and a reduced sweep (minutes)")
+    b.add_argument("--scenes", nargs="+", metavar="SCENE",
+                   help="scene files or names of shipped scenes (default: every scenes/*.xml)")
+    b.add_argument("--out", type=Path, help="output folder (default: out/bench, with --quick "
+                   "out/bench_quick)")
+    b.add_argument("--cache", default=".cache/references",
+                   help="folder for cached reference renders (default: %(default)s)")
+    b.add_argument("--variant", help="Mitsuba variant (default: cuda_ad_rgb if it works, "
+                   "else llvm_ad_rgb)")
+    b.add_argument("--no-balance", action="store_true",
+                   help="render sgreflect's direct pass at the scene's spp")
+    b.set_defaults(func=cmd_bench)
     return p
 
 
