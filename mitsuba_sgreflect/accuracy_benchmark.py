@@ -25,7 +25,7 @@ Every run: the warm time ``time_s`` in seconds (the fastest of ``warm_renders`` 
 the first, more for runs under MIN_TIMING_S; until the image is on the host), ``extra_s`` = first render minus warm (pre-render
 analysis and kernel compilation: a kernel compiles once per process, so only the first run that
 needs it pays, and Dr.Jit's disk cache can make it near zero), relative MSE (eps 0.01) and HDR-FLIP
-of the full image, relative L1 and energy ratio of the indirect part (``compare._metrics``).
+of the full image, relative L1 and energy ratio of the indirect part (``compare.metrics``).
 The indirect part of a method's image is the image minus the same method's direct-only image at
 the same seed and spp: sgreflect's direct pass is Mitsuba's ``direct`` (bit-identical), so
 subtracting a direct-only render removes its Monte Carlo noise exactly and leaves sgreflect's
@@ -250,7 +250,7 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
                    height=run.size[1], spp=spp, time_s=time_s, extra_s=max(extra_s, 0.0),
                    ref_spp=ref.spp, ref_noise_rel_mse=ref.noise_rel_mse,
                    ref_noise_ind_rel_l1=ref.noise_ind_rel_l1,
-                   **compare._metrics(img, ref.image, ind, ref.indirect))
+                   **compare.metrics(img, ref.image, ind, ref.indirect))
         row["below_reference_noise"] = below_noise(row, ref)
         row.update({STAT_PREFIX + k: v for k, v in (stats or {}).items() if k.endswith("_s")})
         run.rows.append(row)

@@ -247,7 +247,9 @@ class Comparison:
         return out_dir
 
 
-def _metrics(img, ref, ind=None, ref_ind=None):
+def metrics(img, ref, ind=None, ref_ind=None):
+    """Relative MSE and FLIP of the full image; relative L1 and energy ratio of the indirect part
+    where given (``ind`` against ``ref_ind``)."""
     m = dict(rel_mse=relative_mse(img, ref), flip=flip(img, ref))
     if ind is not None:
         m.update(ind_rel_l1=relative_l1(ind, ref_ind), ind_energy=energy_ratio(ind, ref_ind))
@@ -323,9 +325,9 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
         dict(method=f"reference path md3{' (cached)' if ref3.cached else ''}", spp=ref_spp,
              time_s=ref3.time_s),
         dict(method=own_name, spp=spp, time_s=warm_s, compile_s=max(first_s - warm_s, 0.0),
-             **_metrics(own, ref3.image, own_ind, ref_ind)),
+             **metrics(own, ref3.image, own_ind, ref_ind)),
         dict(method="path md3, equal time", spp=eq_spp, time_s=eq.time_s,
-             **_metrics(eq3, ref3.image, eq_ind, ref_ind)),
+             **metrics(eq3, ref3.image, eq_ind, ref_ind)),
     ]
     if eq_spp > ref_spp / 4:
         res.notes.append(f"the equal-time path render ({eq_spp} spp) is not much less noisy than "
