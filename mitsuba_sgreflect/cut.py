@@ -31,6 +31,9 @@ from . import sg
 from .reflected_light import transmission
 from .visibility import raytrace, receiver as receiver_visibility
 
+#: Shadow rays per node estimate (``raytrace``): toward its grandchildren's representatives
+#: (``tree.visibility_members``).
+VISIBILITY_TARGETS = 4
 #: Upper bound of the solid angle for a receiver inside a node's bounding sphere: large but
 #: finite, so that a zero factor next to it still gives 0 (inf x 0 would be NaN).
 OMEGA_INSIDE = 1e30
@@ -133,8 +136,8 @@ def _mask_integral(V, axis, sharpness):
 
 
 def node_estimate(scene, si, data, rec, e, active, visibility):
-    """Estimate, lower and upper bound (Color3f each) of the light of inner node element e.
-    The bounds ignore visibility; the estimate is clamped into them, then visibility applied."""
+    """Estimate, lower and upper bound (Color3f each) of the unoccluded light of inner node
+    element e (the estimate clamped into the bound), and the node's visibility (Float)."""
     b, fx = data.buffers, data.effects
     n = e - data.n_triangles
     V = _view(b, n, rec, active)
@@ -210,19 +213,25 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
         _, est, lo_sum, hi_sum = dr.while_loop((mi.UInt32(0), est, lo_sum, hi_sum),
                                                lambda s, *rest: active & (s < data.n_slots), body,
                                                labels=('s', 'est', 'lo', 'hi'), label='sgreflect_node_slots')
-    def target():
-        """A shadow ray toward the centroid of the node's representative triangle."""
-        c = sum((mi.Point3f(dr.gather(mi.Point3d, b[f'v{k}'], rep, active)) for k in range(3)), mi.Point3f(0.0)) / 3.0
-        return [raytrace.lifted(c, dr.gather(mi.Vector3f, b['normal'], rep, active),
-                                dr.gather(mi.Float, b['bulge'], rep, active), si.p)]
-    est *= receiver_visibility(scene, si, rec.n, b, e, target, visibility, active & dr.any(est > 0))
-    return est, lo_sum, hi_sum
+    def targets():
+        """Shadow rays toward the centroids of VISIBILITY_TARGETS triangles spread over the node."""
+        g = lambda T, name, k: dr.gather(T, b[name], VISIBILITY_TARGETS * n + k, active)
+        return [raytrace.lifted(g(mi.Point3f, 'node_vis_point', k), g(mi.Vector3f, 'node_vis_normal', k),
+                                g(mi.Float, 'node_vis_bulge', k), si.p) for k in range(VISIBILITY_TARGETS)]
+    vis = receiver_visibility(scene, si, rec.n, b, e, targets, visibility, active & dr.any(est > 0))
+    return est, lo_sum, hi_sum, vis
 
 
 def _estimate_and_error(scene, si, data, rec, e, active, visibility):
-    """(estimate, error): the error is the bound's width, hi - lo, averaged over RGB."""
-    est, lo, hi = node_estimate(scene, si, data, rec, e, active, visibility)
+    """(estimate, error): the error is the bound's width, hi - lo, averaged over RGB (the bound
+    holds for an unoccluded node). A node whose shadow rays disagree is partly hidden, which the
+    bound cannot see: its error is at least its unoccluded estimate, so that the cut refines it
+    where the light it brings matters."""
+    est, lo, hi, vis = node_estimate(scene, si, data, rec, e, active, visibility)
     err = _mean(hi - lo)
+    if visibility == 'raytrace':
+        err = dr.select((vis > 0) & (vis < 1), dr.maximum(err, _mean(est)), err)
+    est *= vis
     return dr.select(dr.isfinite(est), est, 0.0), dr.select(dr.isfinite(err), err, dr.inf)
 
 

@@ -122,8 +122,8 @@ def make_integrator_class():
          * - receiver_visibility
            - |string|
            - Reflector -> receiver visibility: ``raytrace`` (the fraction of 4 shadow rays,
-             toward each reflector triangle's centroid and vertices, that arrive; one toward a
-             tree node's representative triangle), ``ism`` (imperfect shadow maps of
+             toward each reflector triangle's centroid and vertices, that arrive; 4 per tree node,
+             toward its grandchildren's representatives, a node they disagree on is refined), ``ism`` (imperfect shadow maps of
              ``vpl_count`` virtual point lights on the reflectors, three blended per triangle or
              node; skipped where probe rays find nothing can block) or ``none``.
              (Default: raytrace)

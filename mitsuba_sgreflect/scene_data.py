@@ -178,9 +178,8 @@ def prepare(scene, settings: Settings) -> SceneData:
     build_s = time.perf_counter() - timer
 
     timer = time.perf_counter()
-    receiver_visibility, ism_buffers = _receiver_visibility(
-        scene, settings, tris.select(order), tree,
-        ism.placement_weights(tris.areas[order], refl.diffuse[order], amplitude, sharpness), diag)
+    receiver_visibility, ism_buffers = _receiver_visibility(scene, settings, tris.select(order), tree,
+                                                            refl.diffuse[order], amplitude, sharpness, diag)
     ism_s = time.perf_counter() - timer
 
     # 6. Device buffers.
@@ -217,6 +216,9 @@ def prepare(scene, settings: Settings) -> SceneData:
     b['node_covariance'] = f32(np.stack([cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2],
                                          cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]], axis=1))
     b['node_representative'] = u32(tree.representative[node])
+    vis = tree.visibility_members().ravel()        # the node's shadow-ray targets (raytrace)
+    b['node_vis_point'], b['node_vis_normal'] = f32(cen[order][vis]), f32(fn[order][vis])
+    b['node_vis_bulge'] = f32(tris.bulge[order][vis])
     b['roots'] = u32(tree.roots)
     b.update(_receiver_table(keys, table))
     b.update(ism_buffers)
@@ -236,11 +238,13 @@ def prepare(scene, settings: Settings) -> SceneData:
                      n_roots=len(tree.roots), n_slots=dr.opaque(mi.UInt32, S), buffers=b, stats=stats)
 
 
-def _receiver_visibility(scene, settings, tris, tree, weights, diag):
+def _receiver_visibility(scene, settings, tris, tree, diffuse, lobe_amplitude, lobe_sharpness, diag):
     """The kernel's reflector -> receiver visibility mode and its buffers: for 'ism', imperfect
-    shadow maps where probe rays find that something can block (else 'none')."""
+    shadow maps where probe rays find that something can block (else 'none'). tris: the
+    reflector triangles in element order, with their diffuse radiance and lobes (VPL weights)."""
     if settings.receiver_visibility != 'ism':
         return settings.receiver_visibility, {}
+    weights = ism.placement_weights(tris.areas, diffuse, lobe_amplitude, lobe_sharpness)
     sampler = ism.SurfaceSampler(scene, diag)
     rng = np.random.default_rng(1)
     x, n = sampler.sample(plan.RECEIVER_PROBES, rng)

@@ -51,6 +51,15 @@ class Tree:
             parent[kids[inner] - self.n_triangles] = self.n_triangles + np.nonzero(inner)[0]
         return parent
 
+    def visibility_members(self):
+        """(M, 4) triangles spread over each inner node, toward which its visibility is tested:
+        the representatives of its grandchildren (a child that is a leaf stands for itself, twice)."""
+        N = self.n_triangles
+        rep = lambda e: np.where(e < N, e, self.representative[np.maximum(e, N)])
+        kid = lambda e, side: np.where(e < N, e, side[np.maximum(e - N, 0)])
+        return np.stack([rep(kid(c, side)) for c in (self.left, self.right) for side in (self.left, self.right)],
+                        axis=1)
+
     def members(self, element):
         """Triangle indices under one element (recursive; for tests and checks)."""
         out, stack = [], [element]

@@ -1,12 +1,14 @@
 """The reflector tree and the per-receiver cuts: invariants, the error bound, and agreement with
 brute force (every triangle evaluated exactly), which the path-tracer tests check in turn."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 import drjit as dr
 import mitsuba as mi
 
 from conftest import plane_and_panel, rough_conductor, render, relative_l1, energy_ratio
-from mitsuba_sgreflect import tree as reflector_tree, one_bounce, cut, indirect_pass
+from mitsuba_sgreflect import compare, tree as reflector_tree, one_bounce, cut, indirect_pass
 
 
 def _soup(rng, sizes):
@@ -62,6 +64,12 @@ def test_tree_invariants():
         cos = normal[m] @ tree.normal[e]
         assert np.all(np.arccos(np.clip(cos, -1, 1)) <= tree.cone[e] + 1e-9)
         assert tree.representative[e] in m
+        # the visibility targets lie in the node, one in each grandchild
+        targets = tree.visibility_members()[e - N]
+        assert set(targets) <= set(m)
+        kids = [tree.left[e - N], tree.right[e - N]]
+        grand = [g for k in kids for g in ((k, k) if k < N else (tree.left[k - N], tree.right[k - N]))]
+        assert all(t in tree.members(g) for t, g in zip(targets, grand))
 
 
 def test_node_radiance_and_lobes_aggregate_their_members():
@@ -148,7 +156,7 @@ def test_error_bound_encloses_the_sum_over_the_node():
             continue
         truth = sum(value(t) for t in m).mean(axis=1)
         est, lo, hi = (_columns(a).mean(axis=1) for a in
-                       cut.node_estimate(sc, si, data, rec, dr.opaque(mi.UInt32, int(e)), on, "none"))
+                       cut.node_estimate(sc, si, data, rec, dr.opaque(mi.UInt32, int(e)), on, "none")[:3])
         lit = truth > 1e-6
         checked += int(lit.sum())
         inside += int((lit & (lo <= truth * 1.01) & (truth <= hi * 1.01)).sum())
@@ -193,3 +201,17 @@ def test_tighter_knobs_never_make_the_image_worse(ball):
         assert all(b <= a * 1.05 + 1e-4 for a, b in zip(errors, errors[1:])), errors
     assert by_error[-1] < 0.5 * by_error[0]
     assert by_size[-1] < 0.5 * by_size[0]
+
+
+def test_tree_agrees_with_brute_force_where_nodes_are_partly_hidden():
+    # The Cornell box: the cube and the tilted panel hide parts of the walls' nodes from the floor
+    # and from each other. Before nodes were tested with 4 shadow rays (and refined where the rays
+    # disagree) one ray toward the representative gave rel L1 0.014 here; now 0.0093.
+    scene = compare.load_scene(Path(__file__).resolve().parent.parent / "scenes" / "cornell_glossy.xml",
+                               {"resx": 24, "resy": 24})
+    base = {"type": "sgreflect", "direct": False, "edge_spp": 1, "max_triangles": 3000}
+    tree = render(scene, base, spp=1)
+    brute = render(scene, {**base, "tree_threshold": 10 ** 9}, spp=1)
+    l1, e = relative_l1(tree, brute), energy_ratio(tree, brute)
+    print(f"cornell, raytrace visibility: tree vs brute rel L1 {l1:.4f}, energy {e:.4f}")
+    assert l1 < 1.2 * 0.01 and abs(e - 1) < 0.012
