@@ -3,12 +3,10 @@ blending weights, pull-push, the probe decision, and the ISM-lit image against `
 import logging
 
 import numpy as np
-import drjit as dr
 import mitsuba as mi
 
 from conftest import diffuse, energy_ratio, plane_and_panel, relative_l1, render, rough_conductor, T
 from mitsuba_sgreflect import geometry
-from mitsuba_sgreflect.device_arrays import to_device
 from mitsuba_sgreflect.visibility import ism, raytrace
 
 
@@ -28,11 +26,7 @@ def _panel_maps(scene, count=40, resolution=64, seed=0):
     tris = geometry.subdivide(geometry.shape_triangles(panel), lambda cur, src: np.full(len(cur), 0.05), 10 ** 5)[0]
     vpls = ism.place_vpls(tris, tris.areas, count, 1e-4, rng)
     depth = ism.depth_maps(ism.SurfaceSampler(scene, 8.6), vpls, resolution, rng)
-    f32 = lambda a: to_device(mi.Float, a, np.float32)
-    b = {"vpl_position": f32(vpls.position), "vpl_frame": f32(vpls.frame.reshape(-1, 9)),
-         "vpl_lift": f32(vpls.lift), "ism_depth": f32(np.minimum(depth, 3e38)),
-         "ism_resolution": dr.opaque(mi.UInt32, resolution)}
-    return vpls, b
+    return vpls, ism.map_buffers(vpls, depth)
 
 
 def _against_ray_tests(scene, count=20000, seed=1):

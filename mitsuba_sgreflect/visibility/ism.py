@@ -238,11 +238,16 @@ def build(scene, sampler, tris, weights, element_centres, element_normals, count
     vpls = place_vpls(tris, weights, count, LIFT * diagonal, rng)
     depth = depth_maps(sampler, vpls, resolution, rng)
     idx, w = nearest_vpls(element_centres, element_normals, vpls, normal_scale)
+    return {**map_buffers(vpls, depth), 'ism_vpl': to_device(mi.UInt32, idx, np.uint32),
+            'ism_weight': to_device(mi.Float, w, np.float32)}
+
+
+def map_buffers(vpls, depth):
+    """Device buffers of the VPLs and their maps (V, 2, R, R), as ``vpl_visibility`` reads them."""
     f32 = lambda a: to_device(mi.Float, a, np.float32)
     return {'vpl_position': f32(vpls.position), 'vpl_frame': f32(vpls.frame.reshape(-1, 9)),
             'vpl_lift': f32(vpls.lift), 'ism_depth': f32(np.minimum(depth, 3e38)),
-            'ism_vpl': to_device(mi.UInt32, idx, np.uint32), 'ism_weight': f32(w),
-            'ism_resolution': dr.opaque(mi.UInt32, resolution)}
+            'ism_resolution': dr.opaque(mi.UInt32, depth.shape[-1])}
 
 
 def vpl_visibility(b, k, x, n, active):
