@@ -713,8 +713,9 @@ class BenchResult:
 def run(scenes=None, settings=QUICK, out_dir="out/bench_quick", cache_dir=".cache/references",
         progress=True, command="sgreflect bench"):
     """Benchmark ``scenes`` (default: every shipped scene) and write the CSV, plots, images,
-    ``summary.json``, ``report.md`` and ``index.html`` into ``out_dir``. ``cache_dir``: the
-    reference cache (None: no cache); ``command``: how it was called, for the report."""
+    ``summary.json``, ``report.md`` and ``index.html`` into ``out_dir``, again after each scene
+    (a long run stopped early leaves the scenes it finished). ``cache_dir``: the reference
+    cache (None: no cache); ``command``: how it was called, for the report."""
     t0 = time.perf_counter()
     scene_paths = resolve_scenes(scenes)
     out_dir = Path(out_dir)
@@ -722,22 +723,27 @@ def run(scenes=None, settings=QUICK, out_dir="out/bench_quick", cache_dir=".cach
     log = logging.getLogger("sgreflect")
     level = log.level
     log.setLevel(logging.WARNING)         # one pre-render report per run would drown the bars
+    runs, captions = [], {}
     try:
-        runs = [bench_scene(p, settings, cache_dir, progress) for p in scene_paths]
+        for p in scene_paths:
+            r = bench_scene(p, settings, cache_dir, progress)
+            runs.append(r)
+            plot_scene(r, settings.sweep, out_dir / "plots" / f"{r.name}.png")
+            captions[r.name] = write_images(r, out_dir / "images" / r.name)
+            write_results(runs, captions, settings, out_dir, time.perf_counter() - t0, command)
     finally:
         log.setLevel(level)
+    return BenchResult(runs, out_dir, time.perf_counter() - t0)
+
+
+def write_results(runs, captions, settings, out_dir, wall_s, command):
+    """``runs.csv``, ``summary.json``, ``report.md`` and ``index.html`` of the scenes in ``runs``."""
     write_csv(runs, out_dir / "runs.csv")
-    captions = {}
-    for r in runs:
-        plot_scene(r, settings.sweep, out_dir / "plots" / f"{r.name}.png")
-        captions[r.name] = write_images(r, out_dir / "images" / r.name)
-    wall_s = time.perf_counter() - t0
     (out_dir / "summary.json").write_text(json.dumps(
         dict(command=command, machine=machine(), wall_s=wall_s, settings=asdict(settings),
              scenes=[r.summary for r in runs]), indent=1, default=str))
     write_report(runs, settings, out_dir / "report.md", wall_s, command)
     write_html(runs, captions, out_dir / "index.html", wall_s, command)
-    return BenchResult(runs, out_dir, wall_s)
 
 
 def bench(quick=False, scenes=None, out_dir=None, cache_dir=".cache/references", balance=True,
