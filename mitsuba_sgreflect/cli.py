@@ -170,5 +170,8 @@ def main(argv=None):
         return 2
     except (FileNotFoundError, ValueError, RuntimeError) as e:
         print(f"sgreflect: error: {e}", file=sys.stderr)
+        while e.__cause__ is not None:       # Dr.Jit wraps the real error ("see above")
+            e = e.__cause__
+            print(f"  caused by: {e}", file=sys.stderr)
         return 1
     return 0

@@ -146,7 +146,10 @@ class VPLBaseline:
         self.gatherer.vpls = shoot(scene, self.vpl_count, VPL_SEED + seed)
         self.gatherer.d_min = dr.opaque(mi.Float, self.clamp * scene_diagonal(scene))
         direct = mi.render(scene, integrator=self.direct, spp=spp, seed=seed)
-        indirect = mi.render(scene, integrator=self.gatherer, spp=self.gather_spp, seed=seed)
+        if self.vpl_count_made():
+            indirect = mi.render(scene, integrator=self.gatherer, spp=self.gather_spp, seed=seed)
+        else:           # no photon hit a non-delta surface (few photons, a small target)
+            indirect = dr.zeros(mi.TensorXf, direct.shape)
         full = direct + indirect
         dr.eval(full, indirect)
         dr.sync_thread()

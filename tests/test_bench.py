@@ -7,12 +7,13 @@ from dataclasses import replace
 from pathlib import Path
 
 import mitsuba as mi
+import numpy as np
 import pytest
 
 mi.set_variant("llvm_ad_rgb")
 import mitsuba_sgreflect  # noqa: E402,F401  (registers sgreflect)
 from mitsuba_sgreflect import accuracy_benchmark as ab  # noqa: E402
-from mitsuba_sgreflect import cli, compare, vpl_baseline  # noqa: E402
+from mitsuba_sgreflect import cli, compare, image_io, vpl_baseline  # noqa: E402
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 TINY = replace(ab.QUICK, resolution=16, ref_spp=1024, path_max_spp=64, vpl_counts=(16, 64),
@@ -116,3 +117,22 @@ def test_vpl_converges_to_path_on_diffuse_scene(tmp_path):
         errors[count] = (compare.energy_ratio(ind, ref_ind), compare.relative_l1(ind, ref_ind))
     assert errors[16384][0] == pytest.approx(1.0, abs=0.15), errors
     assert errors[16384][1] < errors[64][1], errors
+
+
+def test_vpl_without_any_vpl_gives_direct_light_only():
+    """Photons that all leave the scene (a light aimed away from everything) make no VPL: the
+    indirect image is zero and the full one is Mitsuba's direct, not a failed gather."""
+    scene = mi.load_dict({
+        "type": "scene",
+        "sensor": {"type": "perspective", "to_world": mi.ScalarTransform4f().look_at([0, 0, 3], [0, 0, 0], [0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 8, "height": 8}},
+        "floor": {"type": "rectangle", "bsdf": {"type": "diffuse"}},
+        "light": {"type": "spot", "cutoff_angle": 10.0, "intensity": {"type": "rgb", "value": 10.0},
+                  "to_world": mi.ScalarTransform4f().look_at([0, 0, 1], [0, 0, 2], [0, 1, 0])},
+    })
+    vpl = vpl_baseline.VPLBaseline(16)
+    full, ind, _ = vpl.render(scene, spp=4)
+    assert vpl.vpl_count_made() == 0
+    assert (ind == 0).all() and np.isfinite(full).all()
+    direct = image_io.as_rgb(mi.render(scene, integrator=mi.load_dict({"type": "direct"}), spp=4))
+    assert np.array_equal(full, direct)
