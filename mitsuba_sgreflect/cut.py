@@ -235,10 +235,28 @@ def _estimate_and_error(scene, si, data, rec, e, active, visibility):
     return dr.select(dr.isfinite(est), est, 0.0), dr.select(dr.isfinite(err), err, dr.inf)
 
 
-def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, visibility):
+def _element(scene, si, data, rec, e, active, leaf, visibility):
+    """(value, error) of element e: exact for a leaf (error 0), the node estimate otherwise."""
+    N = data.n_triangles
+    return dr.if_stmt((e,), active & (e < N),
+                      lambda e: (leaf(e, active & (e < N)), mi.Float(0.0)),
+                      lambda e: _estimate_and_error(scene, si, data, rec, e, active & (e >= N), visibility))
+
+
+@dataclass
+class CutRecord:
+    """Where ``tree_radiance`` writes each lane's cut: lane k's elements go to
+    ids[k cap : k cap + size[k]], in traversal order (at most cap of them)."""
+    ids: mi.UInt32
+    size: mi.UInt32
+    cap: int
+
+
+def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, visibility, record=None):
     """Add to L (Color3f, the loose triangles' light) the light of a cut through every tree.
 
     leaf(t, active) -> Color3f is the exact light of triangle t. Returns (L, elements in the cut).
+    With a ``CutRecord``, each lane also writes the elements of its cut there.
 
     The depth-first traversal keeps no stack (Dr.Jit's per-lane local arrays are read and written
     as if every lane used the same index on the LLVM backend, and divergent writes fail to
@@ -250,15 +268,19 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
     b = data.buffers
     n_roots = dr.opaque(mi.UInt32, data.n_roots)
     N = data.n_triangles
+    lane = dr.arange(mi.UInt32, dr.width(rec.p))
 
     def estimate(e, act):
         return _estimate_and_error(scene, si, data, rec, e, act, visibility)
 
     def element(e, act):
-        """(value, error): exact for a leaf, the node estimate otherwise."""
-        return dr.if_stmt((e,), act & (e < N),
-                          lambda e: (leaf(e, act & (e < N)), mi.Float(0.0)),
-                          lambda e: estimate(e, act & (e >= N)))
+        return _element(scene, si, data, rec, e, act, leaf, visibility)
+
+    def put(e, count, act):
+        """Write element e into the lane's cut record at position `count`."""
+        if record is not None:
+            k = mi.UInt32(count)
+            dr.scatter(record.ids, e, lane * record.cap + k, act & (k < record.cap))
 
     def child(e, which, act):
         n = e - N
@@ -281,6 +303,7 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
                 kid = child(e, k == 1, refine)
                 v, err = element(kid, refine)
                 is_leaf = refine & (kid < N)
+                put(kid, count, is_leaf)
                 first = k == 0
                 c = [dr.select(first, kid, c[0]), dr.select(first, c[1], kid)]
                 cv = [dr.select(first, v, cv[0]), dr.select(first, cv[1], v)]
@@ -298,6 +321,7 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
             size = count + 1.0 + mi.Float(dr.popcnt(pending)) + pending_roots
             refine = on & (err > cut_error * _mean(L_est)) & (size < max_cut)
             accept = on & ~refine
+            put(e, count, accept)
             L += dr.select(accept, v, 0.0)
             count += dr.select(accept, 1.0, 0.0)
             L_est -= dr.select(refine, v, 0.0)
@@ -338,4 +362,59 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
 
     _, L, _, count = dr.while_loop((mi.UInt32(0), L, L_est, mi.Float(0.0)),
                                    lambda r, *rest: active & (r < n_roots), tree_body, label='sgreflect_trees')
+    if record is not None:
+        dr.scatter(record.size, mi.UInt32(count), lane, active)
+    return L, count
+
+
+@dataclass
+class SharedCuts:
+    """Cuts selected at other receivers (the cut points of ``cut_points``), merged per lane.
+
+    ids: cut point k's elements at ids[k cap : k cap + size[k]], sorted by their first leaf
+    position (``tree.leaf_spans``); rows: three UInt32 per lane, the cut points it merges."""
+    ids: mi.UInt32
+    size: mi.UInt32
+    cap: int
+    rows: list
+
+
+def merged_cut_radiance(scene, si, data, rec, L, leaf, active, visibility, shared):
+    """Add to L the light of the finest common refinement of three cuts, evaluated at each lane's
+    own receiver. Returns (L, elements evaluated).
+
+    Each cut partitions the trees' leaf positions into intervals (one per element). Walking the
+    three sorted lists together, the three current elements all hold the next position and are
+    nested (they lie on one path of the tree): the smallest of them is the next piece of the
+    common refinement, and every list whose current element ends where it ends moves on. A node
+    any of the three cuts refines is thus refined here too."""
+    b = data.buffers
+    begin = [r * shared.cap for r in shared.rows]
+    end = [p + dr.gather(mi.UInt32, shared.size, r, active) for p, r in zip(begin, shared.rows)]
+
+    def current(ptr, k, act):
+        """(element, its first and last leaf position) at list k's position ptr."""
+        on = act & (ptr < end[k])
+        e = dr.gather(mi.UInt32, shared.ids, ptr, on)
+        return e, dr.gather(mi.UInt32, b['elem_first_leaf'], e, on), dr.gather(mi.UInt32, b['elem_last_leaf'], e, on)
+
+    def body(ptr, e, first, last, L, count):
+        span = [lk - fk for fk, lk in zip(first, last)]
+        pick_0 = (span[0] <= span[1]) & (span[0] <= span[2])
+        pick_1 = ~pick_0 & (span[1] <= span[2])
+        pick = dr.select(pick_0, e[0], dr.select(pick_1, e[1], e[2]))
+        pick_last = dr.select(pick_0, last[0], dr.select(pick_1, last[1], last[2]))
+        v, _ = _element(scene, si, data, rec, pick, active, leaf, visibility)
+        ptr, e, first, last = list(ptr), list(e), list(first), list(last)
+        for k in range(3):
+            move = last[k] == pick_last
+            ptr[k] = dr.select(move, ptr[k] + 1, ptr[k])
+            nxt = current(ptr[k], k, active & move)
+            e[k], first[k], last[k] = (dr.select(move, a, c) for a, c in zip(nxt, (e[k], first[k], last[k])))
+        return ptr, e, first, last, L + v, count + 1.0
+
+    heads = [current(begin[k], k, active) for k in range(3)]
+    state = (begin, *[[h[i] for h in heads] for i in range(3)], L, mi.Float(0.0))
+    going = lambda ptr, *rest: active & (ptr[0] < end[0]) & (ptr[1] < end[1]) & (ptr[2] < end[2])
+    _, _, _, _, L, count = dr.while_loop(state, going, body, label='sgreflect_merged_cut')
     return L, count

@@ -7,11 +7,19 @@ another shape, a crease (normals apart by more than ~25 degrees) or the backgrou
 again on a k x k grid of sub-pixel positions (k^2 = ``edge_spp``) and averaged, the box-filtered
 value of the pixel. Camera rays come from the sensor itself (``Sensor.sample_ray``), positions
 relative to the film's crop window as in Mitsuba's own pipeline.
+
+With ``cut_spacing`` > 1 (``SharedCutPass``) the pixel centres are shaded in three wavefronts:
+the cut points select their cuts and keep them, the pixels whose grid triangle lies on their own
+surface merge their corners' cuts, and the rest select their own (``cut_points``). The edge
+samples always select their own.
 """
+from dataclasses import dataclass
+
 import numpy as np
 import drjit as dr
 import mitsuba as mi
 
+from . import cut, cut_points
 from .device_arrays import to_device
 
 #: Neighbouring pixels whose normals differ by more than this (cosine) mark a crease.
@@ -24,10 +32,10 @@ def _rays(sensor, px, py, size):
     return sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
 
 
-def _shade(shade_fn, sensor, px, py, size):
+def _shade(shade_fn, sensor, px, py, size, cuts=None):
     """Shade rays through film positions (px, py) in pixels: (radiance (n, 3), shape id, normal)."""
     ray, weight = _rays(sensor, px, py, size)
-    L, shape, normal = shade_fn(ray)
+    L, shape, normal = shade_fn(ray, cuts)
     L = L * weight
     dr.eval(L, shape, normal)
     return (np.asarray(L.numpy(), np.float64).reshape(3, -1).T, np.asarray(shape.numpy()),
@@ -56,15 +64,21 @@ def edge_pixels(shape, normal):
     return edge
 
 
-def render(shade_fn, sensor, edge_spp):
+def render(shade_fn, sensor, edge_spp, shared=None):
     """The indirect image (h, w, 3) as numpy float32.
 
-    shade_fn(ray) -> (Color3f radiance, UInt32 shape id, Vector3f normal) for a wavefront of rays.
+    shade_fn(ray, cuts) -> (Color3f radiance, UInt32 shape id, Vector3f normal) for a wavefront
+    of rays, cuts being None (each ray selects its own cut), a ``cut.CutRecord`` or a
+    ``cut.SharedCuts`` (see ``one_bounce.indirect``). shared: None, or a ``SharedCutPass`` that
+    selects cuts only at cut points and merges them at the pixels between (``cut_points``).
     """
     w, h = (int(v) for v in sensor.film().crop_size())
     y, x = np.mgrid[0:h, 0:w]
-    L, sid, n = _shade(shade_fn, sensor, x.ravel() + 0.5, y.ravel() + 0.5, (w, h))
-    img = L.reshape(h, w, 3)
+    if shared is None:
+        L, sid, n = _shade(shade_fn, sensor, x.ravel() + 0.5, y.ravel() + 0.5, (w, h))
+        img = L.reshape(h, w, 3)
+    else:
+        img, sid, n = shared.render(shade_fn, sensor)
     k = int(round(np.sqrt(max(edge_spp, 1))))
     edge = edge_pixels(sid.reshape(h, w), n.reshape(h, w, 3))
     if k > 1 and edge.any():
@@ -76,3 +90,55 @@ def render(shade_fn, sensor, edge_spp):
         Ls, _, _ = _shade(shade_fn, sensor, px, py, (w, h))
         img[ey, ex] = Ls.reshape(len(ex), k * k, 3).mean(axis=1)
     return img.astype(np.float32)
+
+
+@dataclass
+class SharedCutPass:
+    """Pixel centres shaded with cuts selected every ``spacing`` pixels (``cut_points``).
+
+    surface_fn(ray) -> (UInt32 shape id, Vector3f normal, Point3f position) of the first hits;
+    cap: the largest cut a receiver can select (elements); leaf_first: ``tree.leaf_spans``'s first."""
+    surface_fn: object
+    spacing: int
+    cap: int
+    leaf_first: np.ndarray
+
+    def render(self, shade_fn, sensor):
+        """(image (h, w, 3), shape id (h w,), normal (h w, 3)) at the pixel centres."""
+        w, h = (int(v) for v in sensor.film().crop_size())
+        size = (w, h)
+        grid = cut_points.Grid.over(w, h, self.spacing)
+        y, x = (a.ravel() for a in np.mgrid[0:h, 0:w])
+        ray, _ = _rays(sensor, x + 0.5, y + 0.5, size)
+        sid, n, p = self.surface_fn(ray)
+        dr.eval(sid, n, p)
+        sid = np.asarray(sid.numpy())
+        n, p = (np.asarray(v.numpy(), np.float64).reshape(3, -1).T for v in (n, p))
+        img = np.zeros((h * w, 3))
+
+        # The cut points select their cuts and keep them.
+        gx, gy = grid.points()
+        record = cut.CutRecord(dr.zeros(mi.UInt32, grid.size * self.cap), dr.zeros(mi.UInt32, grid.size),
+                               self.cap)
+        L, _, _ = _shade(shade_fn, sensor, gx + 0.5, gy + 0.5, size, record)
+        img[gy * w + gx] = L
+        dr.eval(record.ids, record.size)
+        ids = np.asarray(record.ids.numpy(), np.int64).reshape(grid.size, self.cap)
+        counts = np.minimum(np.asarray(record.size.numpy(), np.int64), self.cap)
+
+        # The other pixels: merged corner cuts where the three corners agree, else their own.
+        rest = np.nonzero(~grid.is_point(w, h).ravel())[0]
+        corners = grid.corners(x[rest], y[rest])
+        g = gy * w + gx
+        share = cut_points.usable(corners, sid[rest], n[rest], p[rest], sid[g], n[g], p[g], CREASE_COS)
+        share &= (counts[corners] > 0).all(axis=1)      # a corner facing away from the camera has no cut
+        if share.any():
+            ids = cut_points.sort_by_leaf(ids, counts, self.leaf_first)
+            shared = cut.SharedCuts(to_device(mi.UInt32, ids, np.uint32), to_device(mi.UInt32, counts, np.uint32),
+                                    self.cap, [to_device(mi.UInt32, corners[share, k], np.uint32) for k in range(3)])
+            q = rest[share]
+            img[q], _, _ = _shade(shade_fn, sensor, x[q] + 0.5, y[q] + 0.5, size, shared)
+        own = rest[~share]
+        if len(own):
+            img[own], _, _ = _shade(shade_fn, sensor, x[own] + 0.5, y[own] + 0.5, size)
+        return img.reshape(h, w, 3), sid, n

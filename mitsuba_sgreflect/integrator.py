@@ -19,6 +19,7 @@ PROPERTIES = {
     "cut_error": (float, 0.01, lambda v: v >= 0, "must be >= 0"),
     "max_cut": (int, 1000, lambda v: v >= 1, "must be >= 1"),
     "tree_threshold": (int, 200, lambda v: v >= 1, "must be >= 1"),
+    "cut_spacing": (int, 1, lambda v: v >= 1, "must be >= 1"),
     "light_visibility": (str, "raytrace", lambda v: v in LIGHT_MODES, f"is unknown; use one of {LIGHT_MODES}"),
     "receiver_visibility": (str, "raytrace", lambda v: v in RECEIVER_MODES,
                             f"is unknown; use one of {RECEIVER_MODES}"),
@@ -113,6 +114,12 @@ def make_integrator_class():
            - |int|
            - Meshes with at least this many reflector triangles (after subdivision) get a
              reflector tree; smaller ones are evaluated triangle by triangle. (Default: 200)
+         * - cut_spacing
+           - |int|
+           - 1: every pixel selects its own cut. k > 1: cuts are selected at every k-th pixel
+             centre (the vertices of a mesh over the image, the paper's per-vertex cuts), and a
+             pixel between them evaluates the merge of its grid triangle's three cuts where
+             they lie on its own surface. (Default: 1)
          * - light_visibility
            - |string|
            - Light -> reflector visibility, at ``vsm_samples`` points per reflector triangle:
@@ -215,8 +222,8 @@ def make_integrator_class():
                     self._indirect_in_sample = True
             if single:
                 return img
-            ind = indirect_pass.render(lambda ray: self._shade_indirect(scene, ray)[:3], sensor,
-                                       self.opts["edge_spp"])
+            ind = indirect_pass.render(lambda ray, cuts: self._shade_indirect(scene, ray, cuts=cuts)[:3],
+                                       sensor, self.opts["edge_spp"], self._shared_cut_pass(scene))
             if img is None:
                 return mi.TensorXf(ind)
             channels = img.shape[2]
@@ -224,14 +231,28 @@ def make_integrator_class():
             full[..., :3] = ind                 # film channels beyond RGB (alpha, ...) get nothing
             return img + mi.TensorXf(full)
 
-        def _shade_indirect(self, scene, ray, active=True):
+        def _shared_cut_pass(self, scene):
+            """The pixel pass with cuts every ``cut_spacing`` pixels, or None (a cut per pixel)."""
+            if self.opts["cut_spacing"] == 1 or not self.data.n_roots:
+                return None
+
+            def surface(ray):
+                si = scene.ray_intersect(ray)
+                valid = si.is_valid()
+                return (dr.select(valid, dr.reinterpret_array(mi.UInt32, si.shape), 0xFFFFFFFF),
+                        dr.select(valid, si.n, 0.0), dr.select(valid, si.p, 0.0))
+            cap = max(self.opts["max_cut"], self.data.n_roots) + 1
+            return indirect_pass.SharedCutPass(surface, self.opts["cut_spacing"], cap, self.data.leaf_first)
+
+        def _shade_indirect(self, scene, ray, active=True, cuts=None):
             """Indirect radiance, shape id, normal, validity of the first hit of each ray, and the
-            number of reflector elements (tree nodes and triangles) its cut evaluated."""
+            number of reflector elements (tree nodes and triangles) its cut evaluated. cuts: see
+            ``one_bounce.indirect``."""
             si = scene.ray_intersect(ray, active)
             valid = mi.Bool(active) & si.is_valid()
             rec, on = one_bounce.receiver(si, self.data.buffers, valid)
             L, size = one_bounce.indirect(scene, si, self.data, rec, on, self.opts["pieces"],
-                                          self.data.receiver_visibility, self._cut_error, self._max_cut)
+                                          self.data.receiver_visibility, self._cut_error, self._max_cut, cuts)
             shape = dr.select(valid, dr.reinterpret_array(mi.UInt32, si.shape), 0xFFFFFFFF)
             return dr.select(dr.isfinite(L), L, 0.0), shape, dr.select(valid, si.n, 0.0), valid, size
 

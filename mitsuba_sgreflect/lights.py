@@ -154,7 +154,7 @@ def facing_any_light(scene, tris, twosided):
     n = tris.face_normals
     P, M = pts.reshape(-1, 3), np.repeat(n, 4, axis=0)
     lit = np.zeros(len(P), bool)
-    for index, emitter in enumerate(reflecting_emitters(scene)):
+    for emitter in reflecting_emitters(scene):
         uv, _ = _emitter_samples(emitter, 4)
         K = len(uv)
         ds, spec = sample_emitter(emitter, P, M, uv)

@@ -250,9 +250,11 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
     return L
 
 
-def indirect(scene, si, data, rec, active, pieces, visibility, cut_error, max_cut):
+def indirect(scene, si, data, rec, active, pieces, visibility, cut_error, max_cut, cuts=None):
     """One-bounce radiance at the receivers (Color3f) and the number of elements evaluated per
-    receiver (Float): every loose triangle exactly, then a cut through each reflector tree."""
+    receiver (Float): every loose triangle exactly, then through each reflector tree a cut of
+    the receiver's own (``cut.tree_radiance``; ``cuts`` may be a ``cut.CutRecord`` to keep it)
+    or, with ``cuts`` a ``cut.SharedCuts``, the merge of three cuts selected elsewhere."""
     def leaf(t, act):
         return triangle_radiance(scene, si, data, rec, t, act, pieces, visibility)
 
@@ -262,6 +264,10 @@ def indirect(scene, si, data, rec, active, pieces, visibility, cut_error, max_cu
                          labels=('t', 'L'), label='sgreflect_loose_triangles')
     count = dr.select(active, mi.Float(data.n_loose), 0.0)
     if data.n_roots:
-        L, size = cut.tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, visibility)
+        if isinstance(cuts, cut.SharedCuts):
+            L, size = cut.merged_cut_radiance(scene, si, data, rec, L, leaf, active, visibility, cuts)
+        else:
+            L, size = cut.tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, visibility,
+                                        cuts)
         count += size
     return L, count

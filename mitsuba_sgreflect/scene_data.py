@@ -68,6 +68,7 @@ class SceneData:
     n_roots: int = 0
     n_slots: object = None
     buffers: dict = field(default_factory=dict)
+    leaf_first: object = None    # numpy (E,): first leaf position of each element (tree.leaf_spans)
     stats: dict = field(default_factory=dict)
 
 
@@ -220,6 +221,8 @@ def prepare(scene, settings: Settings) -> SceneData:
     b['node_vis_point'], b['node_vis_normal'] = f32(cen[order][vis]), f32(fn[order][vis])
     b['node_vis_bulge'] = f32(tris.bulge[order][vis])
     b['roots'] = u32(tree.roots)
+    leaf_first, leaf_last = tree.leaf_spans()
+    b['elem_first_leaf'], b['elem_last_leaf'] = u32(leaf_first), u32(leaf_last)
     b.update(_receiver_table(keys, table))
     b.update(ism_buffers)
     dr.eval(*b.values())
@@ -235,7 +238,8 @@ def prepare(scene, settings: Settings) -> SceneData:
              N, n_input, stats['diffuse_triangles'], stats['lobes'], len(emitters), N - n_loose,
              len(tree.roots), M, stats['tree_depth'], build_s)
     return SceneData(effects=effects, receiver_visibility=receiver_visibility, n_triangles=dr.opaque(mi.UInt32, N), n_loose=dr.opaque(mi.UInt32, n_loose),
-                     n_roots=len(tree.roots), n_slots=dr.opaque(mi.UInt32, S), buffers=b, stats=stats)
+                     n_roots=len(tree.roots), n_slots=dr.opaque(mi.UInt32, S), buffers=b,
+                     leaf_first=leaf_first, stats=stats)
 
 
 def _receiver_visibility(scene, settings, tris, tree, diffuse, lobe_amplitude, lobe_sharpness, diag):

@@ -71,6 +71,24 @@ class Tree:
                 stack += [self.left[e - self.n_triangles], self.right[e - self.n_triangles]]
         return np.array(sorted(out), np.int64)
 
+    def leaf_spans(self):
+        """(first, last) (E,) each: the positions of an element's first and last triangle when the
+        trees' triangles are listed left child first, root after root (loose triangles: 0, 0).
+        The elements of a cut partition these positions into intervals, which is how cuts are
+        merged (``cut.merged_cut_radiance``)."""
+        N = self.n_triangles
+        count = np.ones(N + self.n_nodes, np.int64)
+        for elem, kids in self.levels():
+            count[elem] = count[kids].sum(axis=1)
+        first = np.zeros(N + self.n_nodes, np.int64)
+        first[self.roots] = np.cumsum(count[self.roots]) - count[self.roots]
+        for elem, kids in reversed(list(self.levels())):
+            first[kids[:, 0]] = first[elem]
+            first[kids[:, 1]] = first[elem] + count[kids[:, 0]]
+        last = first + count - 1
+        last[self.loose] = 0
+        return first, last
+
     def levels(self):
         """(elements (K,), children (K, 2)) of the inner nodes, one level at a time, deepest first,
         so that a node's children are always done before it."""

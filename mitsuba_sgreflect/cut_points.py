@@ -1,0 +1,86 @@
+"""Cuts shared between pixels (ALGORITHM.md §6.3): selected at cut points, merged at the pixels between.
+
+The paper selects cuts at the receiver mesh's vertices and gives each pixel the three cuts of
+its triangle's corners. Mitsuba's receivers are often no meshes (``rectangle``, ``sphere``) or
+meshes whose vertices have nothing to do with the image (a floor of two triangles, a statue of a
+million), so the cut points here are the vertices of a regular mesh laid over the image: the
+pixel centres every ``spacing`` pixels, the last row and column included. Each grid cell is split
+along its diagonal into two triangles. A pixel whose triangle's three corners hit the same shape
+as it does, with normals on the same side of a crease as its own and near its tangent plane, merges
+their three cuts (``cut.merged_cut_radiance``: the finest common refinement, so a node any corner
+refines is refined at the pixel) and evaluates that at its own receiver; every other pixel (a
+silhouette, a crease, a depth step) selects its own cut.
+
+Pixel coordinates: x to the right, y down, integer indices of pixel centres.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+#: A corner further from the pixel's tangent plane than this fraction of its distance does not
+#: either (a depth step on the same shape; a smooth curved surface stays below it).
+PLANE_TOL = 0.3
+
+
+def axis_points(n, spacing):
+    """Pixel indices of the cut points along an axis of n pixels: 0, spacing, ..., and n - 1."""
+    return np.unique(np.append(np.arange(0, n, spacing), n - 1))
+
+
+@dataclass
+class Grid:
+    """The cut points of a w x h image: xs x ys pixel centres, numbered row by row."""
+    xs: np.ndarray
+    ys: np.ndarray
+
+    @classmethod
+    def over(cls, w, h, spacing):
+        return cls(axis_points(w, spacing), axis_points(h, spacing))
+
+    @property
+    def size(self):
+        return len(self.xs) * len(self.ys)
+
+    def points(self):
+        """(size,) x and y pixel indices of the cut points."""
+        y, x = np.meshgrid(self.ys, self.xs, indexing='ij')
+        return x.ravel(), y.ravel()
+
+    def is_point(self, w, h):
+        """(h, w) bool: the pixels that are cut points."""
+        out = np.zeros((h, w), bool)
+        out[np.ix_(self.ys, self.xs)] = True
+        return out
+
+    def corners(self, x, y):
+        """(n, 3) cut-point indices of the triangle of the grid cell holding pixels (x, y)."""
+        i = np.clip(np.searchsorted(self.xs, x, 'right') - 1, 0, len(self.xs) - 2)
+        j = np.clip(np.searchsorted(self.ys, y, 'right') - 1, 0, len(self.ys) - 2)
+        fx = (x - self.xs[i]) / (self.xs[i + 1] - self.xs[i])
+        fy = (y - self.ys[j]) / (self.ys[j + 1] - self.ys[j])
+        nx = len(self.xs)
+        c00, c10, c01, c11 = j * nx + i, j * nx + i + 1, (j + 1) * nx + i, (j + 1) * nx + i + 1
+        lower = fx + fy <= 1.0
+        return np.stack([np.where(lower, c00, c11), c10, c01], axis=1)
+
+
+def usable(corner_ids, shape, normal, position, corner_shape, corner_normal, corner_position, crease_cos):
+    """(n,) bool: the pixels (shape id, normal, position each) whose three corners may share their
+    cut: same shape, normals within crease_cos (cosine) of the pixel's, near its tangent plane."""
+    ok = shape != 0xFFFFFFFF
+    for k in range(3):
+        c = corner_ids[:, k]
+        d = corner_position[c] - position
+        ok &= corner_shape[c] == shape
+        ok &= np.einsum('ij,ij->i', corner_normal[c], normal) >= crease_cos
+        ok &= np.abs(np.einsum('ij,ij->i', d, normal)) <= PLANE_TOL * np.linalg.norm(d, axis=1)
+    return ok
+
+
+def sort_by_leaf(ids, size, leaf_first):
+    """Each row of ids (P, cap) sorted by the elements' first leaf position, its first size[k]
+    entries (the cut) first; what follows is padding."""
+    cap = ids.shape[1]
+    key = leaf_first[ids].astype(np.float64)
+    key[np.arange(cap)[None, :] >= size[:, None]] = np.inf
+    return np.take_along_axis(ids, np.argsort(key, axis=1, kind='stable'), axis=1)
