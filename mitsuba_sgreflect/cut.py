@@ -34,12 +34,6 @@ from .visibility import raytrace, receiver as receiver_visibility
 #: Shadow rays per node estimate (``raytrace``): toward its grandchildren's representatives
 #: (``tree.visibility_members``).
 VISIBILITY_TARGETS = 4
-#: A receiver whose cut max_cut stopped short of cut_error, leaving nodes unrefined whose errors
-#: add up to more than CAP_RETRY times its estimated total, selects it again with the threshold
-#: doubled, up to CAP_ATTEMPTS times in all: a depth-first traversal with a threshold too small
-#: for the budget spends it on its first subtrees and keeps the rest as coarse as they came.
-CAP_RETRY = 1.0
-CAP_ATTEMPTS = 6
 #: Upper bound of the solid angle for a receiver inside a node's bounding sphere: large but
 #: finite, so that a zero factor next to it still gives 0 (inf x 0 would be NaN).
 OMEGA_INSIDE = 1e30
@@ -298,90 +292,76 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
         return r + 1, total + v
     _, L_est = dr.while_loop((mi.UInt32(0), L), lambda r, t: active & (r < n_roots), roots_body)
 
-    def traverse(tau, act, L, L_est):
-        """One depth-first traversal of every tree at threshold tau for the lanes in act:
-        (L, the estimate of the total, elements in the cut, the summed error of the nodes that
-        max_cut kept from being refined)."""
-        def tree_body(r, L, L_est, count, capped_err):
-            pending_roots = mi.Float(n_roots - r - 1)       # each still counts as one element of the cut
-            zero = dr.select(act, mi.UInt32(0), mi.UInt32(0))
+    def tree_body(r, L, L_est, count):
+        pending_roots = mi.Float(n_roots - r - 1)       # each still counts as one element of the cut
+        zero = dr.select(active, mi.UInt32(0), mi.UInt32(0))
 
-            def children(e, refine, L, L_est, count):
-                """Evaluate both children of e (a 2-step loop, so the leaf and node code is traced once):
-                leaves go straight into L; returns (child, value, error) of each."""
-                def body(k, c, cv, ce, L, L_est, count):
-                    kid = child(e, k == 1, refine)
-                    v, err = element(kid, refine)
-                    is_leaf = refine & (kid < N)
-                    put(kid, count, is_leaf)
-                    first = k == 0
-                    c = [dr.select(first, kid, c[0]), dr.select(first, c[1], kid)]
-                    cv = [dr.select(first, v, cv[0]), dr.select(first, cv[1], v)]
-                    ce = [dr.select(first, err, ce[0]), dr.select(first, ce[1], err)]
-                    return (k + 1, c, cv, ce, L + dr.select(is_leaf, v, 0.0), L_est + dr.select(refine, v, 0.0),
-                            count + dr.select(is_leaf, 1.0, 0.0))
-                state = (mi.UInt32(0), [zero, zero], [mi.Color3f(0.0)] * 2, [mi.Float(0.0)] * 2, L, L_est, count)
-                return dr.while_loop(state, lambda k, *rest: refine & (k < 2), body, label='sgreflect_cut_children')[1:]
+        def children(e, refine, L, L_est, count):
+            """Evaluate both children of e (a 2-step loop, so the leaf and node code is traced once):
+            leaves go straight into L; returns (child, value, error) of each."""
+            def body(k, c, cv, ce, L, L_est, count):
+                kid = child(e, k == 1, refine)
+                v, err = element(kid, refine)
+                is_leaf = refine & (kid < N)
+                put(kid, count, is_leaf)
+                first = k == 0
+                c = [dr.select(first, kid, c[0]), dr.select(first, c[1], kid)]
+                cv = [dr.select(first, v, cv[0]), dr.select(first, cv[1], v)]
+                ce = [dr.select(first, err, ce[0]), dr.select(first, ce[1], err)]
+                return (k + 1, c, cv, ce, L + dr.select(is_leaf, v, 0.0), L_est + dr.select(refine, v, 0.0),
+                        count + dr.select(is_leaf, 1.0, 0.0))
+            state = (mi.UInt32(0), [zero, zero], [mi.Color3f(0.0)] * 2, [mi.Float(0.0)] * 2, L, L_est, count)
+            return dr.while_loop(state, lambda k, *rest: refine & (k < 2), body, label='sgreflect_cut_children')[1:]
 
-            def step(e, v, err, known, level, pending, second, done, L, L_est, count, capped_err):
-                on = act & ~done
-                need = on & ~known                      # a pending child just reached: estimate it
-                v_new, err_new = estimate(e, need)
-                v, err = dr.select(need, v_new, v), dr.select(need, err_new, err)
-                size = count + 1.0 + mi.Float(dr.popcnt(pending)) + pending_roots
-                wanted = on & (err > tau * _mean(L_est))
-                refine = wanted & (size < max_cut)
-                capped_err += dr.select(wanted & ~refine, err, 0.0)
-                accept = on & ~refine
-                put(e, count, accept)
-                L += dr.select(accept, v, 0.0)
-                count += dr.select(accept, 1.0, 0.0)
-                L_est -= dr.select(refine, v, 0.0)
-                kids, vals, errs, L, L_est, count = children(e, refine, L, L_est, count)
-                inner = [refine & (c >= N) for c in kids]
-                # go down to the inner child with the larger error; the other one waits
-                both = inner[0] & inner[1]
-                take_right = (both & (errs[1] > errs[0])) | (~inner[0] & inner[1])
-                down = inner[0] | inner[1]
-                bit = mi.UInt32(1) << level
-                pending = dr.select(both, pending | bit, pending)
-                second = dr.select(both, dr.select(take_right, second & ~bit, second | bit), second)
-                e = dr.select(down, dr.select(take_right, kids[1], kids[0]), e)
-                v = dr.select(down, dr.select(take_right, vals[1], vals[0]), v)
-                err = dr.select(down, dr.select(take_right, errs[1], errs[0]), err)
-                level = dr.select(down, level + 1, level)
+        def step(e, v, err, known, level, pending, second, done, L, L_est, count):
+            on = active & ~done
+            need = on & ~known                      # a pending child just reached: estimate it
+            v_new, err_new = estimate(e, need)
+            v, err = dr.select(need, v_new, v), dr.select(need, err_new, err)
+            size = count + 1.0 + mi.Float(dr.popcnt(pending)) + pending_roots
+            refine = on & (err > cut_error * _mean(L_est)) & (size < max_cut)
+            accept = on & ~refine
+            put(e, count, accept)
+            L += dr.select(accept, v, 0.0)
+            count += dr.select(accept, 1.0, 0.0)
+            L_est -= dr.select(refine, v, 0.0)
+            kids, vals, errs, L, L_est, count = children(e, refine, L, L_est, count)
+            inner = [refine & (c >= N) for c in kids]
+            # go down to the inner child with the larger error; the other one waits
+            both = inner[0] & inner[1]
+            take_right = (both & (errs[1] > errs[0])) | (~inner[0] & inner[1])
+            down = inner[0] | inner[1]
+            bit = mi.UInt32(1) << level
+            pending = dr.select(both, pending | bit, pending)
+            second = dr.select(both, dr.select(take_right, second & ~bit, second | bit), second)
+            e = dr.select(down, dr.select(take_right, kids[1], kids[0]), e)
+            v = dr.select(down, dr.select(take_right, vals[1], vals[0]), v)
+            err = dr.select(down, dr.select(take_right, errs[1], errs[0]), err)
+            level = dr.select(down, level + 1, level)
 
-                # otherwise go back up to the deepest level with a pending child, and take it
-                up = on & ~down
-                done |= up & (pending == 0)
-                up &= pending != 0
-                target = 31 - dr.lzcnt(pending)
+            # otherwise go back up to the deepest level with a pending child, and take it
+            up = on & ~down
+            done |= up & (pending == 0)
+            up &= pending != 0
+            target = 31 - dr.lzcnt(pending)
 
-                def climb(e, level):
-                    return dr.gather(mi.UInt32, b['node_parent'], e - N, up), level - 1
-                e, level = dr.while_loop((e, level), lambda e, level: up & (level > target), climb,
-                                         label='sgreflect_cut_climb')
-                bit = mi.UInt32(1) << target
-                e = dr.select(up, child(e, (second & bit) != 0, up), e)
-                pending = dr.select(up, pending & ~bit, pending)
-                level = dr.select(up, target + 1, level)
-                return e, v, err, ~up, level, pending, second, done, L, L_est, count, capped_err
+            def climb(e, level):
+                return dr.gather(mi.UInt32, b['node_parent'], e - N, up), level - 1
+            e, level = dr.while_loop((e, level), lambda e, level: up & (level > target), climb,
+                                     label='sgreflect_cut_climb')
+            bit = mi.UInt32(1) << target
+            e = dr.select(up, child(e, (second & bit) != 0, up), e)
+            pending = dr.select(up, pending & ~bit, pending)
+            level = dr.select(up, target + 1, level)
+            return e, v, err, ~up, level, pending, second, done, L, L_est, count
 
-            root = dr.gather(mi.UInt32, b['roots'], r, act)
-            state = dr.while_loop((root, mi.Color3f(0.0), mi.Float(0.0), ~act, zero, zero, zero, ~act,
-                                   L, L_est, count, capped_err), lambda *s: act & ~s[7], step, label='sgreflect_cut')
-            return r + 1, *state[8:]
+        root = dr.gather(mi.UInt32, b['roots'], r, active)
+        state = dr.while_loop((root, mi.Color3f(0.0), mi.Float(0.0), ~active, zero, zero, zero, ~active,
+                               L, L_est, count), lambda *s: active & ~s[7], step, label='sgreflect_cut')
+        return r + 1, state[8], state[9], state[10]
 
-        return dr.while_loop((mi.UInt32(0), L, L_est, mi.Float(0.0), mi.Float(0.0)),
-                             lambda r, *rest: act & (r < n_roots), tree_body, label='sgreflect_trees')[1:]
-
-    def attempt(tries, tau, again, L_out, count):
-        L_t, total, count_t, capped_err = traverse(tau, again, L, L_est)
-        L_out, count = dr.select(again, L_t, L_out), dr.select(again, count_t, count)
-        again &= (capped_err > CAP_RETRY * _mean(total)) & (tau > 0) & (tries + 1 < CAP_ATTEMPTS)
-        return tries + 1, 2.0 * tau, again, L_out, count
-    _, _, _, L, count = dr.while_loop((mi.UInt32(0), mi.Float(cut_error), mi.Bool(active), L, mi.Float(0.0)),
-                                      lambda tries, tau, again, *rest: again, attempt, label='sgreflect_cut_attempts')
+    _, L, _, count = dr.while_loop((mi.UInt32(0), L, L_est, mi.Float(0.0)),
+                                   lambda r, *rest: active & (r < n_roots), tree_body, label='sgreflect_trees')
     if record is not None:
         dr.scatter(record.size, mi.UInt32(count), lane, active)
     return L, count

@@ -215,9 +215,3 @@ def test_tree_agrees_with_brute_force_where_nodes_are_partly_hidden():
     l1, e = relative_l1(tree, brute), energy_ratio(tree, brute)
     print(f"cornell, raytrace visibility: tree vs brute rel L1 {l1:.4f}, energy {e:.4f}")
     assert l1 < 1.2 * 0.01 and abs(e - 1) < 0.012
-    # A threshold the max_cut budget cannot meet: without selecting such cuts again at a larger
-    # threshold, the depth-first traversal spent the budget on its first subtrees and this
-    # image was 0.12 off brute force (measured), worse than the default's.
-    fine = relative_l1(render(scene, {**base, "cut_error": 0.002}, spp=1), brute)
-    print(f"cornell, cut_error 0.002: tree vs brute rel L1 {fine:.4f}")
-    assert fine <= 1.05 * l1
