@@ -93,6 +93,7 @@ SWEEP = {
     "pieces": Knob((1, 2, 3, 4)),
     "cut_error": Knob((0.2, 0.05, 0.01, 0.002)),
     "max_cut": Knob((30, 100, 1000)),
+    "cut_spacing": Knob((1, 2, 4, 8)),
     "light_visibility": Knob(("raytrace", "vsm", "none")),
     "receiver_visibility": Knob(("raytrace", "ism", "none")),
     "vpl_count": Knob((25, 50, 100, 200, 400), (("receiver_visibility", "ism"),)),
