@@ -74,7 +74,7 @@ def render(shade_fn, sensor, edge_spp, shared=None):
     """
     w, h = (int(v) for v in sensor.film().crop_size())
     y, x = np.mgrid[0:h, 0:w]
-    if shared is None:
+    if shared is None or min(w, h) < 2:       # a grid needs two cut points per axis
         L, sid, n = _shade(shade_fn, sensor, x.ravel() + 0.5, y.ravel() + 0.5, (w, h))
         img = L.reshape(h, w, 3)
     else:
