@@ -13,14 +13,26 @@ directions toward its bounding box (axis a_b, half-angle beta_b):
   values at the nearest and farthest angle the members' axes (within their cone) make with the
   direction cone, at the sharpness range's ends, and the radiance between the members' min and max.
   The receiver's smooth factors are taken at the node (as in the paper; visibility is ignored).
-  The estimate is clamped into the bound; the node's error is hi - lo (mean over RGB).
+  The estimate is clamped into the bound; the node's error is hi - lo (mean over RGB). A node
+  whose bounding box lies behind the receiver's tangent plane brings no light (estimate and bound
+  0): without this test a receiver on a floor or wall refined its own surface's tree, whose bound
+  is unbounded around it, for nothing.
 
 The cut refines, per receiver, the node it pops from a depth-first stack (the child with the
-larger error on top) while that node's error exceeds ``cut_error`` times the running estimate of
-the receiver's total (Lightcuts' criterion, with the sum of all roots' estimates as the start) and
-the cut holds fewer than ``max_cut`` elements. Leaves are evaluated exactly by ``one_bounce``.
-The traversal is stackless (see ``tree_radiance``) and vectorises where a priority queue would
-not: all lanes step together, each on its own node.
+larger error on top) while that node's error exceeds both ``cut_error`` times the running
+estimate of the receiver's total (Lightcuts' criterion, with the sum of all roots' estimates as
+the start) and the floor its share of the ``max_cut`` budget sets, and that share has room for
+its two children. The budget is split as the traversal descends, toward what a global priority
+queue (refine the largest error first) would select: each subtree has a need (``_need``); where
+the room left covers both children's needs, the child visited first may use all but its
+sibling's need, else a part in proportion to its need, and the sibling gets whatever the first
+one left. Where the room cannot meet the threshold, the threshold both children are refined to
+is raised to the one the room can meet (``_raised``), so that a lower ``cut_error`` than the
+budget allows changes nothing. Roots share the budget the same way, in their order. (A single
+budget for the whole traversal was spent on the first subtrees when the threshold asked for more
+than it held, and the rest accepted near the root: a lower ``cut_error`` gave a worse image.)
+Leaves are evaluated exactly by ``one_bounce``. The traversal (see ``tree_radiance``) vectorises
+where a priority queue would not: all lanes step together, each on its own node.
 """
 from dataclasses import dataclass
 
@@ -54,12 +66,55 @@ def _mean(c):
     return (c.x + c.y + c.z) * (1.0 / 3.0)
 
 
+def _need(err, leaves, threshold):
+    """Elements a subtree may need for its error to fall below threshold: sqrt(err / threshold),
+    at least 1 and at most its leaf count (all its leaves for an infinite error or a zero
+    threshold). Measured (indirect light against brute force on a band of 2e4 triangles and the
+    Cornell box): err / threshold over-reserves for siblings with loose bounds (the band's default
+    image 5x worse) and, as the floor of a threshold, leaves the budget unused; the square root
+    does neither (children's bounds shrink faster than their parent's error is split)."""
+    return dr.minimum(leaves, dr.maximum(1.0, dr.sqrt(err / dr.maximum(threshold, 1e-30))))
+
+
+def _claim(err):
+    """sqrt(err) for a finite error, 0 for an unbounded one (which claims all its leaves)."""
+    return dr.sqrt(dr.select(dr.isfinite(err), err, 0.0))
+
+
+def _raised(threshold, needs, claims, room):
+    """The threshold, raised where `room` elements cannot meet the `needs` it sets (summed) to
+    the one at which they meet the needs of errors whose claims (``_claim``) sum to `claims`."""
+    t = dr.maximum(threshold, dr.square(claims / dr.maximum(room, 1.0)))
+    return dr.select(needs > room, t, threshold)
+
+
+def _share(room, need, need_rest, reserve):
+    """Elements of `room` the next part may use: all but what the parts after it need where room
+    suffices, else in proportion to its need; at least 1, leaving `reserve` (one per later part)."""
+    share = dr.maximum(dr.floor(room * need / (need + need_rest)), room - need_rest)
+    return dr.maximum(dr.minimum(share, room - reserve), 1.0)
+
+
+def _pack(deadline, floor):
+    """A pending level's deadline (saturated to [0, 65535]) and threshold floor (the top 16 bits
+    of its float: rounded toward zero, so the floor only ever refines more) in one UInt32."""
+    high = dr.reinterpret_array(mi.UInt32, mi.Float(floor)) & 0xFFFF0000
+    return high | mi.UInt32(dr.clip(deadline, 0.0, 65535.0))
+
+
+def _unpack(word):
+    """(deadline, floor) from ``_pack``."""
+    return mi.Float(word & 0xFFFF), dr.reinterpret_array(mi.Float, word & 0xFFFF0000)
+
+
 @dataclass
 class _NodeView:
     """One inner node seen from the receivers: directions, solid angle and its bounds."""
     r: mi.Vector3f          # unit direction from the receiver to the node's centre
     a_b: mi.Vector3f        # axis of the cone of directions toward the node's bounding box
     beta_b: mi.Float        # its half-angle (pi when the receiver is inside the bounding sphere)
+    inside: mi.Bool         # the receiver is inside the bounding sphere: the upper bound is unbounded
+    behind: mi.Bool         # the bounding box lies behind the receiver's tangent plane: no light
     front: mi.Bool          # the receiver is on the front side of the node's mean plane
     front_possible: mi.Bool
     back_possible: mi.Bool
@@ -96,6 +151,10 @@ def _view(b, n, rec, active):
     inside = d_b <= radius * 1.0001
     beta_b = dr.select(inside, dr.pi, dr.asin(dr.minimum(radius / dr.maximum(d_b, 1e-20), 1.0)))
     d_min = dr.maximum(dr.norm(x - dr.clip(x, lo, hi)), 1e-6 * (radius + d_b))
+    # the box's farthest reach in front of the receiver's tangent plane; up to the rounding of the
+    # coordinates, none (a receiver on a flat node's own plane sees none of it)
+    reach = dr.dot(rec.n, to_box) + dr.dot(dr.abs(rec.n), 0.5 * (hi - lo))
+    behind = reach <= 1e-6 * (radius + dr.max(dr.abs(x)))
     d_max = dr.norm(dr.maximum(dr.abs(x - lo), dr.abs(x - hi)))
 
     theta = _angle(normal, -a_b)            # node normal vs the direction node -> receiver
@@ -118,7 +177,7 @@ def _view(b, n, rec, active):
     turn = dr.select(perp_n > 1e-7, perp / dr.maximum(perp_n, 1e-7), 0.0)
     w_hi = dr.normalize(a_b * dr.cos(step) + turn * dr.sin(step))
     return _NodeView(
-        r=r, a_b=a_b, beta_b=beta_b, front=dr.dot(normal, -r) > 0,
+        r=r, a_b=a_b, beta_b=beta_b, inside=inside, behind=behind, front=dr.dot(normal, -r) > 0,
         front_possible=theta - spread < half, back_possible=theta + spread > half,
         front_certain=theta + spread < half, back_certain=theta - spread > half,
         omega=omega, omega_hi=dr.select(inside, OMEGA_INSIDE, area / (d_min * d_min)),
@@ -137,10 +196,12 @@ def _mask_integral(V, axis, sharpness):
 
 def node_estimate(scene, si, data, rec, e, active, visibility):
     """Estimate, lower and upper bound (Color3f each) of the unoccluded light of inner node
-    element e (the estimate clamped into the bound), and the node's visibility (Float)."""
+    element e (the estimate clamped into the bound), the node's visibility (Float) and whether
+    the upper bound is unbounded (Bool: the receiver is inside the node's bounding sphere)."""
     b, fx = data.buffers, data.effects
     n = e - data.n_triangles
     V = _view(b, n, rec, active)
+    active = active & ~V.behind
     rep = dr.gather(mi.UInt32, b['node_representative'], n, active)
     est, lo_sum, hi_sum = mi.Color3f(0.0), mi.Color3f(0.0), mi.Color3f(0.0)
     diffuse_w = rec.diffuse_factor(V.r)
@@ -219,16 +280,17 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
         return [raytrace.lifted(g(mi.Point3f, 'node_vis_point', k), g(mi.Vector3f, 'node_vis_normal', k),
                                 g(mi.Float, 'node_vis_bulge', k), si.p) for k in range(VISIBILITY_TARGETS)]
     vis = receiver_visibility(scene, si, rec.n, b, e, targets, visibility, active & dr.any(est > 0))
-    return est, lo_sum, hi_sum, vis
+    return est, lo_sum, hi_sum, vis, V.inside & active
 
 
 def _estimate_and_error(scene, si, data, rec, e, active, visibility):
     """(estimate, error): the error is the bound's width, hi - lo, averaged over RGB (the bound
-    holds for an unoccluded node). A node whose shadow rays disagree is partly hidden, which the
-    bound cannot see: its error is at least its unoccluded estimate, so that the cut refines it
-    where the light it brings matters."""
-    est, lo, hi, vis = node_estimate(scene, si, data, rec, e, active, visibility)
+    holds for an unoccluded node), infinite where the bound is unbounded. A node whose shadow rays
+    disagree is partly hidden, which the bound cannot see: its error is at least its unoccluded
+    estimate, so that the cut refines it where the light it brings matters."""
+    est, lo, hi, vis, unbounded = node_estimate(scene, si, data, rec, e, active, visibility)
     err = _mean(hi - lo)
+    err = dr.select(unbounded & (err > 0), dr.inf, err)
     if visibility == 'raytrace':
         err = dr.select((vis > 0) & (vis < 1), dr.maximum(err, _mean(est)), err)
     est *= vis
@@ -258,12 +320,15 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
     leaf(t, active) -> Color3f is the exact light of triangle t. Returns (L, elements in the cut).
     With a ``CutRecord``, each lane also writes the elements of its cut there.
 
-    The depth-first traversal keeps no stack (Dr.Jit's per-lane local arrays are read and written
-    as if every lane used the same index on the LLVM backend, and divergent writes fail to
-    compile): a bit per level (UInt32: trees up to 32 levels, 4e9 triangles) records that the other child of the path's node at that level is
-    still to be visited (and which one it is); going back up follows parent pointers. A pending
-    child's estimate is computed again when it is visited. Each step traces the leaf code once and
-    the node code twice, which keeps the kernel (and its compile time) small.
+    The depth-first traversal keeps its path in bits: a bit per level (UInt32: trees up to 32
+    levels, 4e9 triangles) records that the other child of the path's node at that level is still
+    to be visited (and which one it is); going back up follows parent pointers. Per pending level,
+    what the pending child inherits, the budget deadline (the cut size by which the parent's
+    subtree must be done) and the threshold floor, is packed into one of 32 UInt32 registers
+    (``_pack``; a Dr.Jit local array instead made LLVM take tens of minutes to compile the ISM
+    kernel). A pending child's estimate is computed
+    again when it is visited. Each step traces the leaf code once and the node code twice, which
+    keeps the kernel (and its compile time) small.
     """
     b = data.buffers
     n_roots = dr.opaque(mi.UInt32, data.n_roots)
@@ -287,12 +352,23 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
         return dr.select(which, dr.gather(mi.UInt32, b['node_right'], n, act),
                          dr.gather(mi.UInt32, b['node_left'], n, act))
 
-    def roots_body(r, total):
-        v, _ = estimate(dr.gather(mi.UInt32, b['roots'], r, active), active)
-        return r + 1, total + v
-    _, L_est = dr.while_loop((mi.UInt32(0), L), lambda r, t: active & (r < n_roots), roots_body)
+    def leaves(e, act):
+        return mi.Float(dr.gather(mi.UInt32, b['elem_last_leaf'], e, act) -
+                        dr.gather(mi.UInt32, b['elem_first_leaf'], e, act) + 1)
 
-    def tree_body(r, L, L_est, count):
+    def root_terms(err, n):
+        """A root's part of `rest`: [claim, leaves if its error is finite, leaves if not]."""
+        bounded = dr.isfinite(err)
+        return [_claim(err), dr.select(bounded, n, 0.0), dr.select(bounded, 0.0, n)]
+
+    def roots_body(r, total, rest):
+        root = dr.gather(mi.UInt32, b['roots'], r, active)
+        v, err = estimate(root, active)
+        return r + 1, total + v, [a + c for a, c in zip(rest, root_terms(err, leaves(root, active)))]
+    _, L_est, rest = dr.while_loop((mi.UInt32(0), L, [mi.Float(0.0)] * 3),
+                                   lambda r, *_: active & (r < n_roots), roots_body)
+
+    def tree_body(r, L, L_est, count, rest, levels):
         pending_roots = mi.Float(n_roots - r - 1)       # each still counts as one element of the cut
         zero = dr.select(active, mi.UInt32(0), mi.UInt32(0))
 
@@ -313,13 +389,25 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
             state = (mi.UInt32(0), [zero, zero], [mi.Color3f(0.0)] * 2, [mi.Float(0.0)] * 2, L, L_est, count)
             return dr.while_loop(state, lambda k, *rest: refine & (k < 2), body, label='sgreflect_cut_children')[1:]
 
-        def step(e, v, err, known, level, pending, second, done, L, L_est, count):
+        def step(e, v, err, known, level, pending, second, done, L, L_est, count, deadline, floor, rest, levels):
             on = active & ~done
-            need = on & ~known                      # a pending child just reached: estimate it
+            need = on & ~known                      # a pending child (or the root) just reached: estimate it
             v_new, err_new = estimate(e, need)
             v, err = dr.select(need, v_new, v), dr.select(need, err_new, err)
-            size = count + 1.0 + mi.Float(dr.popcnt(pending)) + pending_roots
-            refine = on & (err > cut_error * _mean(L_est)) & (size < max_cut)
+            threshold = cut_error * _mean(L_est)
+            # a root's share of the budget, against the need of the roots still to come (at least
+            # one element each), and its floor: the threshold the room left can meet for them all
+            at_root = need & (level == 0)
+            root_leaves = leaves(e, at_root)
+            rest = [dr.select(at_root, a - c, a) for a, c in zip(rest, root_terms(err, root_leaves))]
+            rest_need = rest[2] + dr.minimum(rest[1], rest[0] / dr.sqrt(dr.maximum(threshold, 1e-30)))
+            rest_need = dr.maximum(rest_need, pending_roots)
+            root_need = _need(err, root_leaves, threshold)
+            root_share = _share(max_cut - count, root_need, rest_need, pending_roots)
+            deadline = dr.select(at_root, count + root_share, deadline)
+            floor = dr.select(at_root, _raised(threshold, root_need + rest_need, _claim(err) + rest[0], max_cut - count),
+                              floor)
+            refine = on & (err > dr.maximum(threshold, floor)) & (count + 2.0 <= deadline)
             accept = on & ~refine
             put(e, count, accept)
             L += dr.select(accept, v, 0.0)
@@ -331,6 +419,20 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
             both = inner[0] & inner[1]
             take_right = (both & (errs[1] > errs[0])) | (~inner[0] & inner[1])
             down = inner[0] | inner[1]
+            # both children are refined to the threshold the room left can meet (never below this
+            # node's floor); the child taken first gets its share of the room, the pending one
+            # inherits this node's deadline (and with it whatever the first one leaves)
+            room = deadline - count
+            kid_leaves = [leaves(c, both) for c in kids]
+            t = _raised(threshold, _need(errs[0], kid_leaves[0], threshold) + _need(errs[1], kid_leaves[1], threshold),
+                        _claim(errs[0]) + _claim(errs[1]), room)
+            t = dr.maximum(floor, t)
+            needs = [_need(ek, n, t) for n, ek in zip(kid_leaves, errs)]
+            first_share = _share(room, dr.select(take_right, needs[1], needs[0]),
+                                 dr.select(take_right, needs[0], needs[1]), 1.0)
+            levels = [dr.select(both & (level == k), _pack(deadline, t), w) for k, w in enumerate(levels)]
+            deadline = dr.select(both, count + first_share, deadline)
+            floor = dr.select(down, t, floor)
             bit = mi.UInt32(1) << level
             pending = dr.select(both, pending | bit, pending)
             second = dr.select(both, dr.select(take_right, second & ~bit, second | bit), second)
@@ -353,15 +455,22 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
             e = dr.select(up, child(e, (second & bit) != 0, up), e)
             pending = dr.select(up, pending & ~bit, pending)
             level = dr.select(up, target + 1, level)
-            return e, v, err, ~up, level, pending, second, done, L, L_est, count
+            word = levels[0]
+            for k in range(1, len(levels)):
+                word = dr.select(target == k, levels[k], word)
+            stored = _unpack(word)
+            deadline, floor = dr.select(up, stored[0], deadline), dr.select(up, stored[1], floor)
+            return e, v, err, ~up, level, pending, second, done, L, L_est, count, deadline, floor, rest, levels
 
         root = dr.gather(mi.UInt32, b['roots'], r, active)
         state = dr.while_loop((root, mi.Color3f(0.0), mi.Float(0.0), ~active, zero, zero, zero, ~active,
-                               L, L_est, count), lambda *s: active & ~s[7], step, label='sgreflect_cut')
-        return r + 1, state[8], state[9], state[10]
+                               L, L_est, count, mi.Float(0.0), mi.Float(0.0), rest, levels),
+                              lambda *s: active & ~s[7], step, label='sgreflect_cut')
+        return (r + 1, *state[8:11], *state[13:])
 
-    _, L, _, count = dr.while_loop((mi.UInt32(0), L, L_est, mi.Float(0.0)),
-                                   lambda r, *rest: active & (r < n_roots), tree_body, label='sgreflect_trees')
+    levels = [mi.UInt32(0)] * 32        # per pending level: what its pending child inherits (_pack)
+    _, L, _, count, *_ = dr.while_loop((mi.UInt32(0), L, L_est, mi.Float(0.0), rest, levels),
+                                      lambda r, *_: active & (r < n_roots), tree_body, label="sgreflect_trees")
     if record is not None:
         dr.scatter(record.size, mi.UInt32(count), lane, active)
     return L, count

@@ -203,15 +203,33 @@ def test_tighter_knobs_never_make_the_image_worse(ball):
     assert by_size[-1] < 0.5 * by_size[0]
 
 
-def test_tree_agrees_with_brute_force_where_nodes_are_partly_hidden():
-    # The Cornell box: the cube and the tilted panel hide parts of the walls' nodes from the floor
-    # and from each other. Before nodes were tested with 4 shadow rays (and refined where the rays
-    # disagree) one ray toward the representative gave rel L1 0.014 here; now 0.0093.
+@pytest.fixture(scope="module")
+def cornell():
     scene = compare.load_scene(Path(__file__).resolve().parent.parent / "scenes" / "cornell_glossy.xml",
                                {"resx": 24, "resy": 24})
     base = {"type": "sgreflect", "direct": False, "edge_spp": 1, "max_triangles": 3000}
+    return scene, base, render(scene, {**base, "tree_threshold": 10 ** 9}, spp=1)
+
+
+def test_tree_agrees_with_brute_force_where_nodes_are_partly_hidden(cornell):
+    # The Cornell box: the cube and the tilted panel hide parts of the walls' nodes from the floor
+    # and from each other. Before nodes were tested with 4 shadow rays (and refined where the rays
+    # disagree) one ray toward the representative gave rel L1 0.014 here.
+    scene, base, brute = cornell
     tree = render(scene, base, spp=1)
-    brute = render(scene, {**base, "tree_threshold": 10 ** 9}, spp=1)
     l1, e = relative_l1(tree, brute), energy_ratio(tree, brute)
     print(f"cornell, raytrace visibility: tree vs brute rel L1 {l1:.4f}, energy {e:.4f}")
     assert l1 < 1.2 * 0.01 and abs(e - 1) < 0.012
+
+
+def test_a_budget_smaller_than_the_threshold_asks_for_is_shared(cornell):
+    # Four trees (walls, each a receiver inside its own tree's bounds): at cut_error 0.002 and
+    # below, max_cut binds. Spent depth first, the budget went to the first subtrees and the
+    # rest was accepted near the root: 0.002 gave rel L1 0.122 against 0.016 at the default.
+    scene, base, brute = cornell
+    by_error = [relative_l1(render(scene, {**base, "cut_error": t}, spp=1), brute) for t in (0.01, 0.002, 0.0005)]
+    by_size = [relative_l1(render(scene, {**base, "cut_error": 0.002, "max_cut": n}, spp=1), brute)
+               for n in (30, 100, 300)]
+    print("rel L1 by cut_error", by_error, "by max_cut", by_size)
+    for errors in (by_error, by_size):
+        assert all(b <= a * 1.05 + 1e-4 for a, b in zip(errors, errors[1:])), errors
