@@ -28,7 +28,7 @@ the room left covers both children's needs, the child visited first may use all 
 sibling's need, else a part in proportion to its need, and the sibling gets whatever the first
 one left. Where the room cannot meet the threshold, the threshold both children are refined to
 is raised to the one the room can meet (``_raised``), so that a lower ``cut_error`` than the
-budget allows changes nothing. Roots share the budget the same way, in their order. (A single
+budget allows changes little (measured: up to 18 % worse, ``benchmarks/cut_knobs.py``). Roots share the budget the same way, in their order. (A single
 budget for the whole traversal was spent on the first subtrees when the threshold asked for more
 than it held, and the rest accepted near the root: a lower ``cut_error`` gave a worse image.)
 Leaves are evaluated exactly by ``one_bounce``. The traversal (see ``tree_radiance``) vectorises
@@ -326,9 +326,9 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
     what the pending child inherits, the budget deadline (the cut size by which the parent's
     subtree must be done) and the threshold floor, is packed into one of 32 UInt32 registers
     (``_pack``; a Dr.Jit local array instead made LLVM take tens of minutes to compile the ISM
-    kernel). A pending child's estimate is computed
-    again when it is visited. Each step traces the leaf code once and the node code twice, which
-    keeps the kernel (and its compile time) small.
+    kernel). A pending child's estimate is computed again when it is visited. Each step traces
+    the leaf code once and the node code twice, which keeps the kernel (and its compile time)
+    small.
     """
     b = data.buffers
     n_roots = dr.opaque(mi.UInt32, data.n_roots)
