@@ -145,6 +145,25 @@ def _merge_samples(d, E, inv_lambda, normals):
     return axis, E.sum(axis=1) * scale[:, None], inv
 
 
+def shadow_crossed(scene, tris, points, area_samples=4):
+    """(N,) bool: triangles that a shadow boundary crosses, i.e. where for some light sample (a
+    k x k grid of ``area_samples`` per area light) some of `points` (N, S, 3) on the triangle see
+    it and others do not. Shadow rays as in ``incident_light`` (lifted off curved facets)."""
+    N = len(tris)
+    crossed = np.zeros(N, bool)
+    for emitter in reflecting_emitters(scene):
+        uv, _ = _emitter_samples(emitter, area_samples)
+        K = len(uv)
+        ds, spec = sample_emitter(emitter, tris.centroids, tris.face_normals, uv)
+        directional = mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection)
+        p, n, tgt = _shadow_rays(points, tris.face_normals, tris.bulge, _rows(ds.p, N * K), tris.centroids,
+                                 K, directional)
+        vis = raytrace.unblocked(scene, p.reshape(-1, 3), n.reshape(-1, 3), tgt.reshape(-1, 3)).reshape(N * K, -1)
+        lit = _rows(spec, N * K).max(axis=1) > 0
+        crossed |= (lit & vis.any(axis=1) & ~vis.all(axis=1)).reshape(N, K).any(axis=1)
+    return crossed
+
+
 def facing_any_light(scene, tris, twosided):
     """Triangles that some reflecting light reaches on a side that reflects (no shadow test).
 

@@ -34,6 +34,9 @@ EXTENT_RATIO_DIFFUSE, EXTENT_RATIO_SHARP = 0.25, 0.05
 EXTENT_RATIO_SCENE = 1.0 / 24.0
 #: ... but never below this fraction of the diagonal (triangles that touch a light).
 MIN_EXTENT_SCENE = 1.0 / 400.0
+#: A triangle that a shadow boundary crosses is split 1 -> 4 up to this many times (the model
+#: takes the light on a triangle as uniform over it).
+SHADOW_SPLIT_LEVELS = 3
 #: In the tree's 6-D split points a unit normal counts as this fraction of the scene diagonal.
 TREE_NORMAL_SCALE = 1.0 / 8.0
 
@@ -131,14 +134,14 @@ def prepare(scene, settings: Settings) -> SceneData:
     n_input = len(tris)
 
     tris, src = _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warned)
+    if settings.light_visibility != 'none':
+        tris, split_src = _split_shadow_boundaries(scene, tris, settings, warned)
+        src = src[split_src]
     tri_mat, tri_group = tri_mat[src], tri_group[src]
 
     # 3. Light at the triangles and what they reflect.
     fn, sn, cen = tris.face_normals, tris.shading_normals, tris.centroids
-    bary = geometry.stratified_barycentrics(settings.visibility_samples)
-    vis_points = np.einsum('sk,nkj->nsj', bary, tris.vertices)
-    # Pull the shadow-ray origins a hair inside the triangle so that they never sit on an edge.
-    vis_points = 0.999 * vis_points + 0.001 * cen[:, None, :]
+    vis_points = _visibility_points(tris, settings.visibility_samples)
     timer = time.perf_counter()
     incident = lights.incident_light(scene, cen, fn, vis_points, tris.bulge, settings.area_samples,
                                      settings.light_visibility, settings.vsm_resolution)
@@ -319,6 +322,32 @@ def _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warne
         _warn_once(warned, f"subdivision stopped at max_triangles={settings.max_triangles}: some reflector "
                            "triangles stay larger than the one-bounce model wants (raise max_triangles)")
     return out, np.nonzero(lit)[0][src]
+
+
+def _visibility_points(tris, count):
+    """(N, count, 3) stratified points on each triangle at which light visibility is tested,
+    pulled a hair toward the centroid so that a shadow ray never starts on an edge."""
+    points = np.einsum('sk,nkj->nsj', geometry.stratified_barycentrics(count), tris.vertices)
+    return 0.999 * points + 0.001 * tris.centroids[:, None, :]
+
+
+def _split_shadow_boundaries(scene, tris, settings, warned):
+    """Split the triangles that a light's shadow boundary crosses, SHADOW_SPLIT_LEVELS times at
+    most, so that the light on each piece is (nearly) uniform: a triangle half in shadow would
+    otherwise shine with half its light from all of its area, also from the part in the light.
+    Returns the triangles and the index of the input triangle each comes from."""
+    smallest = tris.max_edge / 2 ** SHADOW_SPLIT_LEVELS * 1.01
+
+    def target(cur, src):
+        points = _visibility_points(cur, settings.visibility_samples)
+        split = lights.shadow_crossed(scene, cur, points) & (cur.max_edge > smallest[src])
+        return np.where(split, 0.5 * cur.max_edge, np.inf)
+
+    out, src, capped = geometry.subdivide(tris, target, settings.max_triangles)
+    if capped:
+        _warn_once(warned, f"max_triangles={settings.max_triangles} stopped the splitting of triangles "
+                           "that shadow boundaries cross (raise max_triangles)")
+    return out, src
 
 
 def decide_effects(requested, has_diffuse_reflector, has_glossy_reflector,

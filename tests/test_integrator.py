@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import mitsuba as mi
 
+from mitsuba_sgreflect import geometry, scene_data
 from conftest import (T, diffuse, energy_ratio, indirect_reference, plane_and_panel, relative_l1,
                       render, rough_conductor, sensor)
 
@@ -162,6 +163,36 @@ def test_light_visibility_raytrace_shadows_the_reflector():
     ref = indirect_reference(mi.load_dict(d), spp=512, passes=1)
     assert shadowed.sum() < 0.5 * open_.sum()
     assert abs(shadowed.sum() - ref.sum()) < 0.05 * open_.sum()
+
+
+def _partly_lit_area(scene, data, light_position, points=64):
+    """Area of the reflector triangles in `data` on which some of `points` stratified points see the
+    point light and others do not (Mitsuba's own shadow rays, independent of sgreflect's)."""
+    V = np.stack([np.array(data.buffers[f'v{k}']).reshape(-1, 3) for k in range(3)], 1)
+    P = np.einsum('sk,nkj->nsj', geometry.stratified_barycentrics(points), V).reshape(-1, 3)
+    d = np.asarray(light_position) - P
+    ray = mi.Ray3f(mi.Point3f(*(P + 1e-4 * d).T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
+    ray.maxt = 0.999
+    lit = ~np.array(scene.ray_test(ray)).reshape(len(V), -1)
+    area = 0.5 * np.linalg.norm(np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0]), axis=1)
+    return area[lit.any(axis=1) & ~lit.all(axis=1)].sum()
+
+
+def test_triangles_that_a_shadow_crosses_are_split(monkeypatch):
+    # The panel stands on the floor and shadows it from the light in front: a floor triangle across
+    # the shadow's edge would shine with its mean light from all of its area, also into the shadow.
+    d = plane_and_panel(rough_conductor(0.2), res=8)
+    scene = mi.load_dict(d)
+    light = d["light"]["position"]
+    monkeypatch.setattr(scene_data, "SHADOW_SPLIT_LEVELS", 0)
+    unsplit = _partly_lit_area(scene, scene_data.prepare(scene, scene_data.Settings()), light)
+    monkeypatch.setattr(scene_data, "SHADOW_SPLIT_LEVELS", 3)
+    split = _partly_lit_area(scene, scene_data.prepare(scene, scene_data.Settings()), light)
+    print(f"area of partly lit triangles: {unsplit:.3f} unsplit, {split:.3f} split 3 times")
+    assert unsplit > 0.5                  # the shadow's edge crosses the floor's triangles
+    assert split < 0.25 * unsplit         # each split halves the strip the edge leaves partly lit
+    none = scene_data.prepare(scene, scene_data.Settings(light_visibility="none"))
+    assert none.stats["triangles"] < scene_data.prepare(scene, scene_data.Settings()).stats["triangles"]
 
 
 def test_effects_are_additive():

@@ -1,0 +1,157 @@
+"""Take one caustic pixel apart: which approximation of the glossy -> diffuse term costs what.
+
+At the receiver seen through one pixel centre, the light its diffuse lobe gets from the glossy
+lobes of sgreflect's reflector triangles (the ``glossy_diffuse`` term), evaluated five ways:
+
+1. Monte Carlo: BSDF samples at the receiver, the reflector's glossy lobes lit by Mitsuba's
+   light sampling (the truth, with its standard error);
+2. quadrature over the triangles (k x k points each, those the receiver sees), Mitsuba's BSDF
+   with the exact light direction at every point;
+3. the same with the light direction and shading normal of each triangle's centroid (the
+   model's "constant incidence", ALGORITHM.md §3.2);
+4. the same with the model's SG radiance of each triangle (the GGX/Beckmann SG fit, warped);
+5. the model itself (``sgreflect`` with ``effects=glossy_diffuse``, this pixel).
+
+    .venv/bin/python benchmarks/caustic_breakdown.py scenes/glossy_ring.xml --pixel 45 64
+
+Steps 2-4 use the receiver's own BSDF (Mitsuba's, diffuse lobes only) at every point, so they
+differ only on the reflector's side; 4 -> 5 is the SG integral over the spherical triangle with
+the receiver's smooth factors taken in one direction. Visibility from the light is not tested in
+2-4 (pick a pixel whose reflectors are lit).
+"""
+import argparse
+
+import numpy as np
+import mitsuba as mi
+import drjit as dr
+
+DIFFUSE, GLOSSY = mi.BSDFFlags.DiffuseReflection, mi.BSDFFlags.GlossyReflection
+
+
+def _context(mask):
+    ctx = mi.BSDFContext()
+    ctx.type_mask = mask
+    return ctx
+
+
+def _vec(a):
+    return mi.Vector3f(*np.asarray(a, np.float32).T)
+
+
+def monte_carlo(scene, ray, samples):
+    """(mean rgb, standard error of the channel mean) of the glossy -> diffuse light at the receiver."""
+    ray = mi.Ray3f(mi.Point3f(*[dr.full(mi.Float, c[0], samples) for c in ray.o]),
+                   mi.Vector3f(*[dr.full(mi.Float, c[0], samples) for c in ray.d]))
+    sampler = mi.load_dict({"type": "independent"})
+    sampler.seed(7, samples)
+    si = scene.ray_intersect(ray)
+    bs, _ = si.bsdf(ray).sample(mi.BSDFContext(), si, sampler.next_1d(), sampler.next_2d(), si.is_valid())
+    ok = si.is_valid() & (bs.pdf > 0)
+    w = si.bsdf(ray).eval(_context(DIFFUSE), si, bs.wo, ok) / dr.maximum(bs.pdf, 1e-30)
+    ray2 = si.spawn_ray(si.to_world(bs.wo))
+    si2 = scene.ray_intersect(ray2, ok)
+    ok &= si2.is_valid()
+    ds, light = scene.sample_emitter_direction(si2, sampler.next_2d(), True, ok)
+    f = si2.bsdf(ray2).eval(_context(GLOSSY), si2, si2.to_local(ds.d), ok)
+    c = np.asarray(dr.select(ok, w * f * light, 0.0).numpy(), np.float64).reshape(3, -1)
+    return c.mean(axis=1), c.mean(axis=0).std() / np.sqrt(samples)
+
+
+def reflector_points(data, k):
+    from mitsuba_sgreflect import geometry
+    """Quadrature points on every triangle with a glossy lobe: (points (M, 3), triangle (M,),
+    area weight (M,), face normals (N, 3), vertices (N, 3, 3))."""
+    b = data.buffers
+    V = np.stack([np.asarray(b[f'v{j}'].numpy()).reshape(-1, 3) for j in range(3)], axis=1)
+    S = dr.width(b['slot_side'])
+    amp = np.asarray(b['lobe_amplitude'].numpy()).reshape(-1, S, 3)[:len(V)]
+    glossy = np.nonzero(amp.max(axis=(1, 2)) > 0)[0]
+    cross = np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    normal = cross / np.maximum(2 * area, 1e-30)[:, None]
+    bary = geometry.stratified_barycentrics(k * k)
+    P = np.einsum('sk,nkj->nsj', bary, V[glossy]).reshape(-1, 3)
+    tri = np.repeat(glossy, len(bary))
+    return P, tri, area[tri] / len(bary), normal, V, amp, S
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("scene")
+    ap.add_argument("--pixel", type=int, nargs=2, metavar=("ROW", "COL"), required=True)
+    ap.add_argument("--res", type=int, default=128)
+    ap.add_argument("--k", type=int, default=40, help="quadrature points per triangle: k*k")
+    ap.add_argument("--samples", type=int, default=1 << 22, help="Monte Carlo samples")
+    args = ap.parse_args()
+    mi.set_variant("llvm_ad_rgb")
+    import mitsuba_sgreflect  # noqa: F401  (registers 'sgreflect')
+    from mitsuba_sgreflect import scene_data
+
+    scene = mi.load_file(args.scene, resx=args.res, resy=args.res)
+    row, col = args.pixel
+    ray, _ = scene.sensors()[0].sample_ray(0.0, 0.0, mi.Point2f((col + 0.5) / args.res, (row + 0.5) / args.res),
+                                           mi.Point2f(0.5))
+    si = scene.ray_intersect(ray)
+    x = np.asarray(si.p.numpy(), np.float64).ravel()
+    mc, mc_err = monte_carlo(scene, ray, args.samples)
+
+    data = scene_data.prepare(scene, scene_data.Settings(effects="glossy_diffuse"))
+    P, tri, dA, normal, V, amp, S = reflector_points(data, args.k)
+    d = P - x
+    dist = np.linalg.norm(d, axis=1)
+    w = d / dist[:, None]
+    # the receiver's diffuse BSDF times its cosine toward each point, Mitsuba's own
+    M = len(P)
+    si_x = dr.gather(mi.SurfaceInteraction3f, si, dr.zeros(mi.UInt32, M))
+    f_x = np.asarray(si_x.bsdf().eval(_context(DIFFUSE), si_x, si_x.to_local(_vec(w))).numpy()).reshape(3, -1).T
+    # which points the receiver sees, and the reflector's surface there
+    hit = scene.ray_intersect(si_x.spawn_ray(_vec(w)))
+    seen = np.abs(np.asarray(hit.t.numpy()) - dist) < 1e-3 * np.maximum(dist, 1e-3)
+    seen &= np.einsum('ij,ij->i', -w, normal[tri]) > 0
+    dw = np.abs(np.einsum('ij,ij->i', w, normal[tri])) / dist ** 2 * dA * seen
+
+    def through_bsdf(at_centroid):
+        it = mi.SurfaceInteraction3f(hit)
+        q = V[tri].mean(axis=1) if at_centroid else P
+        if at_centroid:          # the mean of the shading normals over the triangle's points
+            n_s = np.asarray(hit.sh_frame.n.numpy()).reshape(3, -1).T * seen[:, None]
+            n_c = np.zeros((len(V), 3))
+            np.add.at(n_c, tri, n_s)
+            n_c /= np.maximum(np.linalg.norm(n_c, axis=1, keepdims=True), 1e-30)
+            it.sh_frame = mi.Frame3f(_vec(n_c[tri]))
+        it.wi = it.to_local(_vec(-w))
+        probe = dr.zeros(mi.Interaction3f, M)
+        probe.p = mi.Point3f(*q.astype(np.float32).T)
+        ds, light = scene.emitters()[0].sample_direction(probe, mi.Point2f(0.5, 0.5))
+        f = it.bsdf().eval(_context(GLOSSY), it, it.to_local(ds.d))
+        L = np.asarray((f * light).numpy()).reshape(3, -1).T
+        return np.einsum('ij,ij,i->j', L, f_x, dw)
+
+    axis = np.asarray(data.buffers['lobe_axis'].numpy()).reshape(-1, S, 3)[:len(V)]
+    lam = np.asarray(data.buffers['lobe_sharpness'].numpy()).reshape(-1, S)[:len(V)]
+    model_L = np.zeros((M, 3))
+    for s in range(S):
+        live = (amp[tri, s].max(axis=1) > 0) & (lam[tri, s] < 1e30)
+        g = np.exp(np.where(live, lam[tri, s] * (np.einsum('ij,ij->i', w, -axis[tri, s]) - 1), -np.inf))
+        model_L += amp[tri, s] * g[:, None]
+    model_sg = np.einsum('ij,ij,i->j', model_L, f_x, dw)
+
+    integrator = mi.load_dict({"type": "sgreflect", "direct": False, "effects": "glossy_diffuse", "edge_spp": 1})
+    model = np.asarray(mi.render(scene, integrator=integrator, spp=1), np.float64)[row, col, :3]
+
+    truth = mc.mean()
+    print(f"{args.scene} pixel ({row}, {col}) at {np.round(x, 4)}; {len(V)} reflector triangles, "
+          f"{int(seen.sum())} of {M} quadrature points seen")
+    print("| what is evaluated at the receiver | value | against the truth |")
+    print("|---|---|---|")
+    print(f"| Monte Carlo, {args.samples} samples | {truth:.5f} ± {mc_err:.5f} | — |")
+    for name, v in [("quadrature, Mitsuba's BSDF, exact light direction", through_bsdf(False)),
+                    ("quadrature, Mitsuba's BSDF, light direction and shading normal at each centroid",
+                     through_bsdf(True)),
+                    ("quadrature of the model's SG radiance per triangle", model_sg),
+                    ("the model (sgreflect, this pixel)", model)]:
+        print(f"| {name} | {v.mean():.5f} | {100 * (v.mean() / truth - 1):+.1f} % |")
+
+
+if __name__ == "__main__":
+    main()
