@@ -199,6 +199,16 @@ def _split4(V, N):
     return children(V, mV), children(N, mN)
 
 
+def orthonormal_frames(normals):
+    """(V, 3, 3) right-handed orthonormal frames with rows (s, t, n) around unit vectors n (V, 3);
+    s is built from the world axis least aligned with n, so it is never degenerate."""
+    n = np.asarray(normals, np.float64).reshape(-1, 3)
+    helper = np.eye(3)[np.argmin(np.abs(n), axis=1)]
+    s = np.cross(helper, n)
+    s /= np.linalg.norm(s, axis=1, keepdims=True)
+    return np.stack([s, np.cross(n, s), n], axis=1)
+
+
 def stratified_barycentrics(count):
     """`count` fixed points spread over a triangle, as (k*k, 3) barycentric weights, k = round(sqrt(count)).
 

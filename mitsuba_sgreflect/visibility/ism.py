@@ -106,14 +106,6 @@ def _point_in(V, rng):
     return (1 - su)[:, None] * V[:, 0] + (su * (1 - v))[:, None] * V[:, 1] + (su * v)[:, None] * V[:, 2]
 
 
-def _frames(n):
-    """(V, 3, 3) orthonormal frames with rows s, t, n around unit normals n (V, 3)."""
-    helper = np.where(np.abs(n[:, 0:1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    s = np.cross(helper, n)
-    s /= np.linalg.norm(s, axis=1, keepdims=True)
-    return np.stack([s, np.cross(n, s), n], axis=1)
-
-
 def place_vpls(tris, weights, count, lift, rng):
     """`count` VPLs on triangles `tris` (geometry.Triangles), by systematic sampling of the
     weights (N,) in the given triangle order (spatially coherent for tree order), at a random
@@ -121,7 +113,7 @@ def place_vpls(tris, weights, count, lift, rng):
     cdf = np.cumsum(weights) / weights.sum()
     t = np.minimum(np.searchsorted(cdf, (np.arange(count) + rng.random()) / count), len(cdf) - 1)
     n = tris.face_normals[t]
-    return VPLs(_point_in(tris.vertices[t], rng), _frames(n), np.maximum(tris.bulge[t], lift))
+    return VPLs(_point_in(tris.vertices[t], rng), geometry.orthonormal_frames(n), np.maximum(tris.bulge[t], lift))
 
 
 def placement_weights(areas, diffuse, lobe_amplitude, lobe_sharpness):

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import mitsuba as mi
 import numpy as np
 
+from .. import geometry
+
 # Gaussian pre-filter: standard deviation in texels, truncated at FILTER_RADIUS texels (5 taps).
 # It smooths shadow edges over a few texels; wider filters widen the penumbra and the region
 # where two occluders' depths mix (light bleeding). Worst share of floor points off their ray
@@ -90,11 +92,7 @@ def _cube_frames():
 
 def _frame(forward):
     """A right-handed orthonormal frame (rows right, up, forward) around `forward`."""
-    f = forward / np.linalg.norm(forward)
-    helper = np.eye(3)[np.argmin(np.abs(f))]
-    right = np.cross(helper, f)
-    right /= np.linalg.norm(right)
-    return np.array([right, np.cross(f, right), f])
+    return geometry.orthonormal_frames(np.asarray(forward) / np.linalg.norm(forward))[0]
 
 
 def _local(frames, d):
