@@ -25,14 +25,7 @@ import numpy as np
 import mitsuba as mi
 import drjit as dr
 
-DIFFUSE, GLOSSY = mi.BSDFFlags.DiffuseReflection, mi.BSDFFlags.GlossyReflection
-
-
-def _context(mask):
-    ctx = mi.BSDFContext()
-    ctx.type_mask = mask
-    return ctx
-
+from error_by_term import DIFFUSE, GLOSSY, component_context
 
 def _vec(a):
     return mi.Vector3f(*np.asarray(a, np.float32).T)
@@ -47,12 +40,12 @@ def monte_carlo(scene, ray, samples):
     si = scene.ray_intersect(ray)
     bs, _ = si.bsdf(ray).sample(mi.BSDFContext(), si, sampler.next_1d(), sampler.next_2d(), si.is_valid())
     ok = si.is_valid() & (bs.pdf > 0)
-    w = si.bsdf(ray).eval(_context(DIFFUSE), si, bs.wo, ok) / dr.maximum(bs.pdf, 1e-30)
+    w = si.bsdf(ray).eval(component_context(DIFFUSE), si, bs.wo, ok) / dr.maximum(bs.pdf, 1e-30)
     ray2 = si.spawn_ray(si.to_world(bs.wo))
     si2 = scene.ray_intersect(ray2, ok)
     ok &= si2.is_valid()
     ds, light = scene.sample_emitter_direction(si2, sampler.next_2d(), True, ok)
-    f = si2.bsdf(ray2).eval(_context(GLOSSY), si2, si2.to_local(ds.d), ok)
+    f = si2.bsdf(ray2).eval(component_context(GLOSSY), si2, si2.to_local(ds.d), ok)
     c = np.asarray(dr.select(ok, w * f * light, 0.0).numpy(), np.float64).reshape(3, -1)
     return c.mean(axis=1), c.mean(axis=0).std() / np.sqrt(samples)
 
@@ -103,7 +96,7 @@ def main():
     # the receiver's diffuse BSDF times its cosine toward each point, Mitsuba's own
     M = len(P)
     si_x = dr.gather(mi.SurfaceInteraction3f, si, dr.zeros(mi.UInt32, M))
-    f_x = np.asarray(si_x.bsdf().eval(_context(DIFFUSE), si_x, si_x.to_local(_vec(w))).numpy()).reshape(3, -1).T
+    f_x = np.asarray(si_x.bsdf().eval(component_context(DIFFUSE), si_x, si_x.to_local(_vec(w))).numpy()).reshape(3, -1).T
     # which points the receiver sees, and the reflector's surface there
     hit = scene.ray_intersect(si_x.spawn_ray(_vec(w)))
     seen = np.abs(np.asarray(hit.t.numpy()) - dist) < 1e-3 * np.maximum(dist, 1e-3)
@@ -123,7 +116,7 @@ def main():
         probe = dr.zeros(mi.Interaction3f, M)
         probe.p = mi.Point3f(*q.astype(np.float32).T)
         ds, light = scene.emitters()[0].sample_direction(probe, mi.Point2f(0.5, 0.5))
-        f = it.bsdf().eval(_context(GLOSSY), it, it.to_local(ds.d))
+        f = it.bsdf().eval(component_context(GLOSSY), it, it.to_local(ds.d))
         L = np.asarray((f * light).numpy()).reshape(3, -1).T
         return np.einsum('ij,ij,i->j', L, f_x, dw)
 

@@ -28,7 +28,8 @@ TERMS = ("diffuse_diffuse", "diffuse_glossy", "glossy_diffuse", "glossy_glossy")
 DIFFUSE, GLOSSY = mi.BSDFFlags.DiffuseReflection, mi.BSDFFlags.GlossyReflection
 
 
-def _context(mask):
+def component_context(mask):
+    """A BSDF context that evaluates and samples only the lobes in `mask` (e.g. DIFFUSE)."""
     ctx = mi.BSDFContext()
     ctx.type_mask = mask
     return ctx
@@ -52,14 +53,14 @@ def reference_by_term(scene, spp, seed, batch=64):
         bsdf1 = si1.bsdf(ray)
         bs, _ = bsdf1.sample(mi.BSDFContext(), si1, sampler.next_1d(), sampler.next_2d(), si1.is_valid())
         ok = si1.is_valid() & (bs.pdf > 0) & ~mi.has_flag(bs.sampled_type, mi.BSDFFlags.Delta)
-        receiver = [bsdf1.eval(_context(m), si1, bs.wo, ok) / dr.maximum(bs.pdf, 1e-30) for m in (DIFFUSE, GLOSSY)]
+        receiver = [bsdf1.eval(component_context(m), si1, bs.wo, ok) / dr.maximum(bs.pdf, 1e-30) for m in (DIFFUSE, GLOSSY)]
         ray2 = si1.spawn_ray(si1.to_world(bs.wo))
         si2 = scene.ray_intersect(ray2, ok)
         ok &= si2.is_valid()
         ds, light = scene.sample_emitter_direction(si2, sampler.next_2d(), True, ok)
         bsdf2 = si2.bsdf(ray2)
         wo2 = si2.to_local(ds.d)
-        reflector = [bsdf2.eval(_context(m), si2, wo2, ok) for m in (DIFFUSE, GLOSSY)]
+        reflector = [bsdf2.eval(component_context(m), si2, wo2, ok) for m in (DIFFUSE, GLOSSY)]
         pixels = np.asarray(idx.numpy())
         for t, name in enumerate(TERMS):
             src, dst = name.split("_")
