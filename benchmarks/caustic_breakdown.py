@@ -16,8 +16,8 @@ lobes of sgreflect's reflector triangles (the ``glossy_diffuse`` term), evaluate
 
 Steps 2-4 use the receiver's own BSDF (Mitsuba's, diffuse lobes only) at every point, so they
 differ only on the reflector's side; 4 -> 5 is the SG integral over the spherical triangle with
-the receiver's smooth factors taken in one direction. Visibility from the light is not tested in
-2-4 (pick a pixel whose reflectors are lit).
+the receiver's smooth factors taken in one direction. Point and spot lights only; visibility
+from the light is not tested in 2-4 (pick a pixel whose reflectors are lit).
 """
 import argparse
 
@@ -81,6 +81,9 @@ def main():
     from mitsuba_sgreflect import scene_data
 
     scene = mi.load_file(args.scene, resx=args.res, resy=args.res)
+    if not all(mi.has_flag(e.flags(), mi.EmitterFlags.DeltaPosition) for e in scene.emitters()):
+        raise SystemExit("caustic_breakdown: every light must be a point or spot light (the quadrature "
+                         "takes one light direction per point)")
     row, col = args.pixel
     ray, _ = scene.sensors()[0].sample_ray(0.0, 0.0, mi.Point2f((col + 0.5) / args.res, (row + 0.5) / args.res),
                                            mi.Point2f(0.5))
@@ -115,9 +118,11 @@ def main():
         it.wi = it.to_local(_vec(-w))
         probe = dr.zeros(mi.Interaction3f, M)
         probe.p = mi.Point3f(*q.astype(np.float32).T)
-        ds, light = scene.emitters()[0].sample_direction(probe, mi.Point2f(0.5, 0.5))
-        f = it.bsdf().eval(component_context(GLOSSY), it, it.to_local(ds.d))
-        L = np.asarray((f * light).numpy()).reshape(3, -1).T
+        L = np.zeros((M, 3))
+        for emitter in scene.emitters():
+            ds, light = emitter.sample_direction(probe, mi.Point2f(0.5, 0.5))
+            f = it.bsdf().eval(component_context(GLOSSY), it, it.to_local(ds.d))
+            L += np.asarray((f * light).numpy()).reshape(3, -1).T
         return np.einsum('ij,ij,i->j', L, f_x, dw)
 
     axis = np.asarray(data.buffers['lobe_axis'].numpy()).reshape(-1, S, 3)[:len(V)]
