@@ -9,8 +9,12 @@ lobes of sgreflect's reflector triangles (the ``glossy_diffuse`` term), evaluate
    with the exact light direction at every point;
 3. the same with the light direction and shading normal of each triangle's centroid (the
    model's "constant incidence", ALGORITHM.md §3.2);
-4. the same with the model's SG radiance of each triangle (the GGX/Beckmann SG fit, warped);
-5. the model itself (``sgreflect`` with ``effects=glossy_diffuse``, this pixel).
+4. the same with the model's SG radiance of each triangle (the GGX/Beckmann SG fit, warped),
+   and then with its smooth factors (the reflector's outgoing factor, the receiver's BSDF and
+   cosine) taken in one direction per triangle: the model's omega* (``one_bounce._peak_direction``),
+   or the SG-weighted mean direction over the triangle;
+5. the model itself (``sgreflect`` with ``effects=glossy_diffuse``, this pixel), without the
+   reflector tree (brute force) and with it.
 
     .venv/bin/python benchmarks/caustic_breakdown.py scenes/glossy_ring.xml --pixel 45 64
 
@@ -20,6 +24,7 @@ the receiver's smooth factors taken in one direction. Point and spot lights only
 from the light is not tested in 2-4 (pick a pixel whose reflectors are lit).
 """
 import argparse
+from types import SimpleNamespace
 
 import numpy as np
 import mitsuba as mi
@@ -78,7 +83,7 @@ def main():
     args = ap.parse_args()
     mi.set_variant("llvm_ad_rgb")
     import mitsuba_sgreflect  # noqa: F401  (registers 'sgreflect')
-    from mitsuba_sgreflect import scene_data
+    from mitsuba_sgreflect import one_bounce, reflected_light, scene_data
 
     scene = mi.load_file(args.scene, resx=args.res, resy=args.res)
     if not all(mi.has_flag(e.flags(), mi.EmitterFlags.DeltaPosition) for e in scene.emitters()):
@@ -125,17 +130,48 @@ def main():
             L += np.asarray((f * light).numpy()).reshape(3, -1).T
         return np.einsum('ij,ij,i->j', L, f_x, dw)
 
-    axis = np.asarray(data.buffers['lobe_axis'].numpy()).reshape(-1, S, 3)[:len(V)]
-    lam = np.asarray(data.buffers['lobe_sharpness'].numpy()).reshape(-1, S)[:len(V)]
-    model_L = np.zeros((M, 3))
+    b = data.buffers
+    axis = np.asarray(b['lobe_axis'].numpy()).reshape(-1, S, 3)[:len(V)]
+    lam = np.asarray(b['lobe_sharpness'].numpy()).reshape(-1, S)[:len(V)]
+    side = np.asarray(b['slot_side'].numpy())
+    N = len(V)
+    alpha = dr.gather(mi.Float, b['reflector_alpha'], mi.UInt32(np.arange(N)))
+    ggx = dr.gather(mi.Float, b['reflector_ggx'], mi.UInt32(np.arange(N))) > 0
+    n_s = np.asarray(b['shading_normal'].numpy()).reshape(-1, 3)
+    outgoing = lambda s, d, t: np.asarray(reflected_light.outgoing_factor(
+        mi.Float(-side[s] * np.einsum('ij,ij->i', n_s[t], d)), dr.gather(mi.Float, alpha, mi.UInt32(t)),
+        dr.gather(mi.Bool, ggx, mi.UInt32(t))).numpy())
+
+    def receiver_f(d):
+        """The receiver's diffuse BSDF times its cosine toward directions d (K, 3), Mitsuba's."""
+        si_d = dr.gather(mi.SurfaceInteraction3f, si, dr.zeros(mi.UInt32, len(d)))
+        return np.asarray(si_d.bsdf().eval(component_context(DIFFUSE), si_d, si_d.to_local(_vec(d))).numpy()).reshape(3, -1).T
+
+    # the model's SG radiance: with its smooth factors at every point, and in one direction per
+    # triangle (omega*, as the model takes them, and the SG-weighted mean direction over the triangle)
+    cen = V.mean(axis=1)
+    w_c = (cen - x) / np.linalg.norm(cen - x, axis=1, keepdims=True)
+    radius = np.sqrt(np.max(np.sum((V - cen[:, None]) ** 2, axis=2), axis=1))
+    sin_r = np.minimum(radius / np.linalg.norm(cen - x, axis=1), 1.0)
+    view = SimpleNamespace(w=_vec(w_c), cos_radius=mi.Float(np.sqrt(1 - sin_r ** 2).astype(np.float32)))
+    model_sg, one_dir = np.zeros(3), {"omega*": np.zeros(3), "mean": np.zeros(3)}
     for s in range(S):
         live = (amp[tri, s].max(axis=1) > 0) & (lam[tri, s] < 1e30)
         g = np.exp(np.where(live, lam[tri, s] * (np.einsum('ij,ij->i', w, -axis[tri, s]) - 1), -np.inf))
-        model_L += amp[tri, s] * g[:, None]
-    model_sg = np.einsum('ij,ij,i->j', model_L, f_x, dw)
+        model_sg += np.einsum('ij,i,ij,i->j', amp[tri, s], g * outgoing(s, w, tri), f_x, dw)
+        mass = np.zeros((N, 3))
+        np.add.at(mass, tri, amp[tri, s] * (g * dw)[:, None])
+        mean = np.zeros((N, 3))
+        np.add.at(mean, tri, w * (g * dw)[:, None])
+        peak = one_bounce._peak_direction(view, _vec(-axis[:, s]), mi.Float(lam[:, s].astype(np.float32)))
+        for name, d in (("omega*", np.asarray(peak.numpy()).reshape(3, -1).T),
+                        ("mean", mean / np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-30))):
+            one_dir[name] += np.einsum('ij,i,ij->j', mass, outgoing(s, d, np.arange(N)), receiver_f(d))
 
-    integrator = mi.load_dict({"type": "sgreflect", "direct": False, "effects": "glossy_diffuse", "edge_spp": 1})
-    model = np.asarray(mi.render(scene, integrator=integrator, spp=1), np.float64)[row, col, :3]
+    def model(**cut):
+        integrator = mi.load_dict({"type": "sgreflect", "direct": False, "effects": "glossy_diffuse",
+                                   "edge_spp": 1, **cut})
+        return np.asarray(mi.render(scene, integrator=integrator, spp=1), np.float64)[row, col, :3]
 
     truth = mc.mean()
     print(f"{args.scene} pixel ({row}, {col}) at {np.round(x, 4)}; {len(V)} reflector triangles, "
@@ -147,7 +183,11 @@ def main():
                     ("quadrature, Mitsuba's BSDF, light direction and shading normal at each centroid",
                      through_bsdf(True)),
                     ("quadrature of the model's SG radiance per triangle", model_sg),
-                    ("the model (sgreflect, this pixel)", model)]:
+                    ("the same, its smooth factors in one direction per triangle: omega* (as the model)",
+                     one_dir["omega*"]),
+                    ("the same, in the SG-weighted mean direction over each triangle", one_dir["mean"]),
+                    ("the model without the tree (sgreflect, tree_threshold = 10^9)", model(tree_threshold=10 ** 9)),
+                    ("the model (sgreflect, this pixel)", model())]:
         print(f"| {name} | {v.mean():.5f} | {100 * (v.mean() / truth - 1):+.1f} % |")
 
 

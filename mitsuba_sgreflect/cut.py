@@ -11,7 +11,9 @@ directions toward its bounding box (axis a_b, half-angle beta_b):
 - the **bound** [lo, hi] holds every member's value: the solid angle between
   A max(0, cos(angle(n_N, -a_b) + cone_N + beta_b)) / d_max^2 and A / d_min^2, the lobes between their
   values at the nearest and farthest angle the members' axes (within their cone) make with the
-  direction cone, at the sharpness range's ends, and the radiance between the members' min and max.
+  direction cone, at the sharpness range's ends, the reflectors' outgoing factor G1(n.r)/(n.r)
+  between its values at the ends of the range of n.r over the normal cone (``_NodeView.outgoing``),
+  and the radiance between the members' min and max.
   The receiver's smooth factors are taken at the node (as in the paper; visibility is ignored).
   The estimate is clamped into the bound; the node's error is hi - lo (mean over RGB). A node
   whose bounding box lies behind the receiver's tangent plane brings no light (estimate and bound
@@ -40,7 +42,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import sg
-from .reflected_light import transmission
+from .reflected_light import COS_EPS, outgoing_factor, transmission
 from .visibility import raytrace, receiver as receiver_visibility
 
 #: Shadow rays per node estimate (``raytrace``): toward its grandchildren's representatives
@@ -130,6 +132,20 @@ class _NodeView:
     cos_x_lo: mi.Float
     cos_x_hi: mi.Float
     w_hi: mi.Vector3f       # direction in the cone nearest the receiver's normal
+    cos_normal: mi.Float    # node normal . (direction from the node's centre to the receiver)
+    normal_angle: mi.Float  # angle between the node's normal and the box axis toward the receiver
+    normal_spread: mi.Float  # bound on how far the members' (shading) normals and directions
+                             # toward the receiver deviate from those two
+
+    def outgoing(self, front, alpha, ggx):
+        """Estimate, lower and upper bound of the reflectors' outgoing factor G1(n.r)/(n.r) toward
+        the receiver on the front (True) or back side (``reflected_light.outgoing_factor``; it
+        falls as n.r grows, so the bounds are its values at the ends of the range of n.r)."""
+        angle = dr.select(front, self.normal_angle, dr.pi - self.normal_angle)
+        factor = lambda cos: outgoing_factor(cos, alpha, ggx)
+        return (factor(dr.select(front, self.cos_normal, -self.cos_normal)),
+                factor(dr.cos(dr.maximum(angle - self.normal_spread, 0.0))),
+                factor(dr.maximum(dr.cos(dr.minimum(angle + self.normal_spread, dr.pi)), COS_EPS)))
 
 
 def _view(b, n, rec, active):
@@ -186,7 +202,7 @@ def _view(b, n, rec, active):
         cos_x=dr.maximum(dr.dot(rec.n, r), 0.0),
         cos_x_lo=dr.maximum(dr.cos(dr.minimum(delta_n + beta_b, dr.pi)), 0.0),
         cos_x_hi=dr.cos(dr.maximum(delta_n - beta_b, 0.0)),
-        w_hi=w_hi)
+        w_hi=w_hi, cos_normal=-dr.dot(normal, r), normal_angle=theta, normal_spread=spread)
 
 
 def _mask_integral(V, axis, sharpness):
@@ -236,6 +252,9 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
                     active & dr.any(rec.specular > 0) & (mu > 0))
 
     if fx['glossy_diffuse'] or fx['glossy_glossy']:
+        alpha = dr.gather(mi.Float, b['reflector_alpha'], rep, active)     # one material per tree
+        ggx = dr.gather(mi.Float, b['reflector_ggx'], rep, active) > 0
+
         def body(s, est, lo_sum, hi_sum):
             j = e * data.n_slots + s
             g = lambda T, name: dr.gather(T, b['lobe_' + name], j, active)
@@ -249,7 +268,8 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
             omega_lo = dr.select(front & V.front_certain, V.omega_lo_front,
                                  dr.select(~front & V.back_certain, V.omega_lo_back, 0.0))
             omega_hi = dr.select(possible, V.omega_hi, 0.0)
-            A = dr.select(seen, A, 0.0)
+            out, out_lo, out_hi = V.outgoing(front, alpha, ggx)
+            A, A_lo, A_hi = dr.select(seen, A * out, 0.0), A_lo * out_lo, A_hi * out_hi
             delta_r = _angle(V.a_b, axis)
             spread = V.beta_b + g(mi.Float, 'cone')
             gr_hi = _sg_at(lam_lo, delta_r - spread)

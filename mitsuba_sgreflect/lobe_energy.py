@@ -1,20 +1,19 @@
-"""Energy correction of the single-SG microfacet lobes.
+"""Energy correction of the SG microfacet lobes.
 
 The warped SG lobes of an NDF (``sg.ndf_lobes`` + ``sg.warp_ndf_lobe``) with their smooth factors
 pulled out do not reflect the same energy as the microfacet BRDF they stand for: the fit is not
-normalised exactly, the warp distorts the lobes at oblique angles, and masking is taken at the
-lobe centre (a single-SG GGX lobe reflected up to ~25 % too much at alpha = 0.3-0.5; Beckmann
-~10 % too little at alpha = 0.5). This module tabulates, per
-distribution, roughness alpha and cosine of the fixed direction, the ratio
+normalised exactly and the warp distorts the lobes at oblique angles. This module tabulates, per
+distribution, roughness alpha and cosine of the fixed direction f, the ratio
 
-    c = integral of f(i, o) (n.o) do over the hemisphere (Mitsuba's microfacet BRDF, F = 1)
-        / integral of the SG model of the same thing,
+    c = integral of D(h) G(f, v) dv over the hemisphere (Mitsuba's microfacet D and Smith G)
+        / integral of the SG model of D(h) times G1(n.f) G1(n.v) over the same,
 
-and both lobe amplitudes are multiplied by it, so each lobe carries the right total energy.
-``REFLECTOR`` is the model of ``reflected_light`` (masking G1(n.i)^2 at the lobe centre),
-``RECEIVER`` that of ``one_bounce`` (G1 of the integration direction evaluated pointwise).
-Tables are built once per process by quadrature (about a second) and looked up bilinearly in
-(log alpha, cos) on the device.
+with v the other direction (integrated), and the lobe amplitudes are multiplied by it, so each
+lobe carries the right total energy. The same c serves both sides of the bounce: a receiver
+(f = the view direction, its BRDF slice times n.v has D G / (4 n.f)) and a reflector (f = the
+light direction, its radiance toward v times n.v has D G / 4, with G1(n.v) / (n.v) taken toward
+each receiver, ``reflected_light.outgoing_factor``). Tables are built once per process by
+quadrature (about a second) and looked up bilinearly in (log alpha, cos) on the device.
 """
 import functools
 import math
@@ -28,7 +27,6 @@ from .device_arrays import to_device
 
 ALPHA_MIN, ALPHA_MAX, N_ALPHA = 0.005, 1.0, 24
 COS_MIN, N_COS = 0.02, 16
-REFLECTOR, RECEIVER = 0, 1
 #: Bounds of the correction: near grazing both energies are tiny and their ratio is not to be trusted.
 C_MIN, C_MAX = 0.67, 1.5
 
@@ -54,55 +52,49 @@ def _lobe_frame_quadrature(sharpness, n_theta=32, n_phi=48):
     return d.reshape(len(t0), -1, 3), wts.reshape(len(t0), -1)
 
 
-def _ratios(alpha, cos_fixed, ggx, model):
+def _ratios(alpha, cos_fixed, ggx):
     """c for arrays of (alpha, cos) pairs: exact microfacet energy over the SG model's energy.
 
-    The fixed direction (light for REFLECTOR, view for RECEIVER) is i = (sin, 0, cos); the lobe's
-    axis is its mirror direction; the integration runs over the other direction o.
+    The fixed direction is f = (sin, 0, cos); the lobe's axis is its mirror direction; the
+    integration runs over the other direction v.
     """
     name = 'ggx' if ggx else 'beckmann'
-    lam_d, mu_d = sg.ndf_lobes(alpha, np.full(len(alpha), ggx))          # (E, 2) each
+    lam_d, mu_d = sg.ndf_lobes(alpha, np.full(len(alpha), ggx))          # (E, NDF_LOBES) each
     s = np.sqrt(1 - cos_fixed ** 2)
     lam_w = lam_d / (4 * cos_fixed[:, None])
     local, wts = _lobe_frame_quadrature(lam_w.max(axis=1))         # (E, Q, 3), (E, Q)
     E, Q = wts.shape
     # rotate the lobe frame (+z) onto the axis (-s, 0, cos): x' = (cos, 0, s), y' = y
-    o = np.stack([local[..., 0] * cos_fixed[:, None] - local[..., 2] * s[:, None], local[..., 1],
+    v = np.stack([local[..., 0] * cos_fixed[:, None] - local[..., 2] * s[:, None], local[..., 1],
                   local[..., 0] * s[:, None] + local[..., 2] * cos_fixed[:, None]], -1)
-    i = np.broadcast_to(np.stack([s, 0 * s, cos_fixed], -1)[:, None, :], o.shape)
+    f = np.broadcast_to(np.stack([s, 0 * s, cos_fixed], -1)[:, None, :], v.shape)
     axis = np.stack([-s, 0 * s, cos_fixed], -1)[:, None, :]
-    h = i + o
+    h = f + v
     h /= np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-12)
-    f32 = lambda v: mi.Vector3f(*v.reshape(-1, 3).T.astype(np.float32))
+    f32 = lambda x: mi.Vector3f(*x.reshape(-1, 3).T.astype(np.float32))
     a = np.repeat(alpha, Q).astype(np.float32)
     dist = mi.MicrofacetDistribution(mi.MicrofacetType.GGX if ggx else mi.MicrofacetType.Beckmann, mi.Float(a))
-    DG = np.asarray((dist.eval(f32(h)) * dist.G(f32(i), f32(o), f32(h))).numpy(), np.float64).reshape(E, Q)
+    DG = np.asarray((dist.eval(f32(h)) * dist.G(f32(f), f32(v), f32(h))).numpy(), np.float64).reshape(E, Q)
     g1 = lambda c: np.asarray(sg.smith_g1(mi.Float(c.ravel().astype(np.float32)), mi.Float(a), name).numpy(),
                               np.float64).reshape(E, Q)
-    cz, cf = o[..., 2], np.broadcast_to(cos_fixed[:, None], (E, Q))
-    half_d2 = 0.5 * np.sum((o - axis) ** 2, axis=-1)
+    cz, cf = v[..., 2], np.broadcast_to(cos_fixed[:, None], (E, Q))
+    half_d2 = 0.5 * np.sum((v - axis) ** 2, axis=-1)
     lobe = sum(np.exp(-lam_w[:, k, None] * half_d2) * mu_d[:, k, None] for k in range(lam_w.shape[1]))
-    if model == REFLECTOR:   # radiance times cos_o per unit irradiance: f cos_i cos_o vs mu G1(i)^2/(4 cos_i) lobe cos_o
-        exact = DG / 4.0
-        approx = lobe * g1(cf) ** 2 / (4 * cf) * cz
-    else:                    # BRDF slice times cos: f cos_o vs mu G1(o) G1(i) / (4 cos_i) lobe
-        exact = DG / (4 * cf)
-        approx = lobe * g1(cz) * g1(cf) / (4 * cf)
+    approx = lobe * g1(cz) * g1(cf)
     above = cz > 1e-6
-    num = np.sum(np.where(above, exact, 0) * wts, axis=1)
+    num = np.sum(np.where(above, DG, 0) * wts, axis=1)
     den = np.sum(np.where(above, approx, 0) * wts, axis=1)
     return np.where(den > 0, num / np.where(den > 0, den, 1), 1.0)
 
 
 @functools.lru_cache(maxsize=None)
 def table():
-    """(2 models, 2 distributions, N_ALPHA, N_COS) float32 array of c, clamped to [C_MIN, C_MAX]."""
+    """(2 distributions (Beckmann, GGX), N_ALPHA, N_COS) float32 array of c, clamped to [C_MIN, C_MAX]."""
     alphas, coss = _grids()
     A, C = (g.ravel() for g in np.meshgrid(alphas, coss, indexing='ij'))
-    out = np.ones((2, 2, N_ALPHA, N_COS), np.float32)
-    for model in (REFLECTOR, RECEIVER):
-        for ggx in (0, 1):
-            out[model, ggx] = np.clip(_ratios(A, C, ggx, model), C_MIN, C_MAX).reshape(N_ALPHA, N_COS)
+    out = np.ones((2, N_ALPHA, N_COS), np.float32)
+    for ggx in (0, 1):
+        out[ggx] = np.clip(_ratios(A, C, ggx), C_MIN, C_MAX).reshape(N_ALPHA, N_COS)
     return out
 
 
@@ -111,8 +103,9 @@ def device_table():
     return to_device(mi.Float, table())
 
 
-def correction(model, alpha, cos_theta, ggx):
-    """Bilinear lookup of c on the device. alpha, cos_theta: mi.Float; ggx: mi.Bool; model: int."""
+def correction(alpha, cos_theta, ggx):
+    """Bilinear lookup of c on the device. alpha, cos_theta (of the fixed direction): mi.Float;
+    ggx: mi.Bool."""
     buf = device_table()
     la = (dr.log(dr.clip(alpha, ALPHA_MIN, ALPHA_MAX)) - math.log(ALPHA_MIN)) \
         / (math.log(ALPHA_MAX) - math.log(ALPHA_MIN)) * (N_ALPHA - 1)
@@ -120,6 +113,6 @@ def correction(model, alpha, cos_theta, ggx):
     a0 = dr.minimum(mi.UInt32(dr.floor(la)), N_ALPHA - 2)
     c0 = dr.minimum(mi.UInt32(dr.floor(lc)), N_COS - 2)
     fa, fc = la - mi.Float(a0), lc - mi.Float(c0)
-    base = (model * 2 + dr.select(ggx, 1, 0)) * (N_ALPHA * N_COS)
+    base = dr.select(ggx, N_ALPHA * N_COS, 0)
     at = lambda da, dc: dr.gather(mi.Float, buf, mi.UInt32(base) + (a0 + da) * N_COS + c0 + dc)
     return dr.lerp(dr.lerp(at(0, 0), at(0, 1), fc), dr.lerp(at(1, 0), at(1, 1), fc), fa)

@@ -308,7 +308,7 @@ def material_from_bsdf(bsdf) -> SGMaterial:
 def material_table(materials):
     """Stack SGMaterials into float32 arrays for upload: 'diffuse', 'specular', 'eta', 'k' (N, 3);
     'alpha', 'diffuse_eta', 'ggx' (0/1), 'twosided' (0/1) (N,); the NDF's SG lobes
-    'ndf_sharpness', 'ndf_amplitude' (N, 2) (``sg.ndf_lobes``)."""
+    'ndf_sharpness', 'ndf_amplitude' (N, sg.NDF_LOBES) (``sg.ndf_lobes``)."""
     vec = lambda key: np.asarray([getattr(m, key) for m in materials], dtype=np.float32).reshape(-1, 3)
     scal = lambda vals: np.asarray(vals, dtype=np.float32).reshape(-1)
     lam, mu = sg.ndf_lobes([m.alpha for m in materials], [m.distribution == "ggx" for m in materials])

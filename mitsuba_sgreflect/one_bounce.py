@@ -6,24 +6,28 @@ as the spherical triangle Omega_T, with omega* the direction in which the smooth
 
   diffuse -> diffuse  L_d T(n_T.r) k_d/pi T(n.omega*) T(n.o) max(0, n . Gamma_T)   (Gamma_T exact)
   diffuse -> glossy   L_d T(n_T.r) H(omega*) S_T(p_x, lambda_x)
-  glossy  -> diffuse  A k_d/pi T(n.omega*) T(n.o) max(0, n.omega*) S_T(-i_r, lambda_r)
-  glossy  -> glossy   A H(omega*) mu S_T(p, lambda),  (p, lambda, log mu) = product of the two lobes
+  glossy  -> diffuse  A O(omega*) k_d/pi T(n.omega*) T(n.o) max(0, n.omega*) S_T(-i_r, lambda_r)
+  glossy  -> glossy   A O(omega*) H(omega*) mu S_T(p, lambda),  (p, lambda, log mu) = product of the two lobes
 
 with the receiver's glossy lobes p_x = reflect(o, n), lambda_x = lambda_D / (4 n.o) (one per NDF
 lobe, ``sg.ndf_lobes``; their terms are summed), the smooth factor
-H(w) = k_s mu_D c F(w.h) G1(n.w) G1(n.o) / (4 n.o) (c: ``lobe_energy``), and S_T the SG integral over Omega_T
+H(w) = k_s mu_D c F(w.h) G1(n.w) G1(n.o) / (4 n.o) (c: ``lobe_energy``), the reflector's outgoing
+factor O(w) = G1(n_T.r)/(n_T.r) toward r = -w (``reflected_light.outgoing_factor``, n_T its shading
+normal at the centroid), and S_T the SG integral over Omega_T
 (``triangle.sg_triangle_integral``, Float64). ``triangle_radiance`` evaluates one triangle: its
 diffuse terms, then a symbolic loop over its lobe slots (one per light, NDF lobe and side);
 ``indirect`` loops over the triangles outside any tree and hands the trees to ``cut``. The terms
 a scene lacks are not traced at all. Directions point away from the surface they belong to.
 """
 from dataclasses import dataclass
+import functools
+import operator
 
 import drjit as dr
 import mitsuba as mi
 
 from . import cut, lobe_energy, sg, triangle
-from .reflected_light import transmission
+from .reflected_light import outgoing_factor, transmission
 from .visibility import raytrace, receiver as receiver_visibility
 
 COS_EPS = 1e-4
@@ -33,7 +37,7 @@ COS_EPS = 1e-4
 class Receiver:
     """The receiver's material at each lane, as SG lobes and smooth factors (world space).
 
-    lobe_sharpness, lobe_amplitude: one entry per NDF lobe (``sg.ndf_lobes``; GGX has two),
+    lobe_sharpness, lobe_amplitude: one entry per NDF lobe (``sg.ndf_lobes``, ``sg.NDF_LOBES``),
     all around lobe_axis; an amplitude of 0 marks an unused lobe."""
     p: mi.Point3f
     n: mi.Vector3f
@@ -83,12 +87,11 @@ def receiver(si, buffers, active):
     cos_o = dr.select(flip, -cos_o, cos_o)
     alpha = dr.maximum(g1('alpha'), 1e-4)
     ggx = g1('ggx') > 0
-    lam_d = dr.gather(mi.Vector2f, buffers['mat_ndf_sharpness'], key, active)
-    mu_d = dr.gather(mi.Vector2f, buffers['mat_ndf_amplitude'], key, active)
-    correction = lobe_energy.correction(lobe_energy.RECEIVER, alpha, cos_o, ggx)
+    ndf = lambda name, k: dr.gather(mi.Float, buffers['mat_ndf_' + name], key * sg.NDF_LOBES + k, active)
+    correction = lobe_energy.correction(alpha, cos_o, ggx)
     axis = sg.reflect(o, n)                       # the warped lobes share their axis
-    lams = [sg.warp_ndf_lobe(o, n, lam_d[k])[1] for k in range(2)]
-    mus = [mu_d[k] * correction for k in range(2)]
+    lams = [sg.warp_ndf_lobe(o, n, ndf('sharpness', k))[1] for k in range(sg.NDF_LOBES)]
+    mus = [ndf('amplitude', k) * correction for k in range(sg.NDF_LOBES)]
     return Receiver(p=si.p, n=n, o=o, cos_o=cos_o, diffuse=g3('diffuse'), specular=g3('specular'),
                     alpha=alpha, ggx=ggx, eta=g3('eta'), k=g3('k'), diffuse_eta=g1('diffuse_eta'),
                     lobe_axis=axis, lobe_sharpness=lams, lobe_amplitude=mus), \
@@ -204,7 +207,7 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
         dd = has_diffuse & lit if fx['diffuse_diffuse'] else mi.Bool(False)
         dg = [has_glossy & lit & (mu > 0) & _may_reach(T, rec.lobe_axis, lam) if fx['diffuse_glossy']
               else mi.Bool(False) for lam, mu in zip(rec.lobe_sharpness, rec.lobe_amplitude)]
-        seen = visibility_for(seen, dd | dg[0] | dg[1])
+        seen = visibility_for(seen, functools.reduce(operator.or_, dg, dd))
         term = mi.Color3f(0.0)
         if fx['diffuse_diffuse']:
             gamma = mi.Vector3f(triangle.vector_irradiance(*T.a))
@@ -217,24 +220,30 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
         L += Ld * term * dr.maximum(seen, 0.0)
 
     if fx['glossy_diffuse'] or fx['glossy_glossy']:
+        n_s = dr.gather(mi.Vector3f, b['shading_normal'], t, on)
+        alpha = dr.gather(mi.Float, b['reflector_alpha'], t, on)
+        ggx = dr.gather(mi.Float, b['reflector_ggx'], t, on) > 0
+
         def body(s, seen, acc):
             j = t * data.n_slots + s
             A = dr.gather(mi.Color3f, b['lobe_amplitude'], j, on)
-            lit = on & dr.any(A > 0) & (T.height * dr.gather(mi.Float, b['slot_side'], s, on) > 0)
+            side = dr.gather(mi.Float, b['slot_side'], s, on)
+            lit = on & dr.any(A > 0) & (T.height * side > 0)
+            toward = lambda w: outgoing_factor(-side * dr.dot(n_s, w), alpha, ggx)   # w: receiver -> reflector
             axis = -dr.gather(mi.Vector3f, b['lobe_axis'], j, lit)        # as seen from the receiver
             lam = dr.gather(mi.Float, b['lobe_sharpness'], j, lit)
             gd = lit & has_diffuse & _may_reach(T, axis, lam) if fx['glossy_diffuse'] else mi.Bool(False)
-            gg = [mi.Bool(False)] * 2
+            gg = [mi.Bool(False)] * sg.NDF_LOBES
             if fx['glossy_glossy']:
                 for k, (lam_x, mu) in enumerate(zip(rec.lobe_sharpness, rec.lobe_amplitude)):
                     p, lam_p, log_mu = sg.sg_product(axis, lam, rec.lobe_axis, lam_x)
                     gg[k] = lit & has_glossy & (mu > 0) & _may_reach(T, p, lam_p, log_mu)
-            seen = visibility_for(seen, gd | gg[0] | gg[1])
+            seen = visibility_for(seen, functools.reduce(operator.or_, gg, gd))
             term = mi.Color3f(0.0)
             if fx['glossy_diffuse']:
                 S = _sg_integral(T, axis, lam, pieces, gd & (seen > 0))
                 w = _peak_direction(T, axis, lam)
-                term += rec.diffuse_factor(w) * (dr.maximum(dr.dot(rec.n, w), 0.0) * S)
+                term += rec.diffuse_factor(w) * (dr.maximum(dr.dot(rec.n, w), 0.0) * toward(w) * S)
             if fx['glossy_glossy']:
                 for lam_x, mu, on_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gg):
                     # the product lobe in Float64: its sharpness and log-amplitude come from
@@ -243,7 +252,7 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
                                                      mi.Vector3d(rec.lobe_axis), mi.Float64(lam_x))
                     S = _sg_integral(T, p, lam_p, pieces, on_k & (seen > 0))
                     w = _peak_direction(T, mi.Vector3f(p), mi.Float(lam_p))
-                    term += rec.glossy_factor(w) * (mu * S * mi.Float(dr.exp(log_mu)))
+                    term += rec.glossy_factor(w) * (mu * toward(w) * S * mi.Float(dr.exp(log_mu)))
             return s + 1, seen, acc + A * term * dr.maximum(seen, 0.0)
         _, _, L = dr.while_loop((mi.UInt32(0), seen, L), lambda s, seen, acc: on & (s < data.n_slots), body,
                                 labels=('s', 'seen', 'L'), label='sgreflect_lobe_slots')

@@ -5,12 +5,17 @@ the centroid), E_k the irradiance on a plane facing the sample (visibility inclu
 shading normal at the centroid (flipped for two-sided materials lit from behind):
 
 - diffuse: L_d(r) = k_d/pi T(n.i) T(n.r) sum_k E_k (n.i), T = Fresnel transmission of plastics;
-- glossy: one lobe per sample and NDF lobe (GGX: two, ``sg.ndf_lobes``),
-  L_s(r) = A exp(lambda_r (r.i_r - 1)) with i_r = reflect(i, n),
+- glossy: one lobe per sample and NDF lobe (``sg.ndf_lobes``; Beckmann one, GGX ``sg.NDF_LOBES``),
+  L_s(r) = A exp(lambda_r (r.i_r - 1)) G1(n.r)/(n.r) with i_r = reflect(i, n),
   lambda_w = lambda_D / (4 n.i), lambda_r = lambda_l lambda_w / (lambda_l + lambda_w) for an SG light
   of sharpness lambda_l (point lights: lambda_r = lambda_w), and
-  A = E_k lambda_l/(lambda_l + lambda_w) k_s mu_D F(n.i) G1(n.i)^2 / (4 n.i) c, with c the energy
+  A = E_k lambda_l/(lambda_l + lambda_w) k_s mu_D F(n.i) G1(n.i) / 4 c, with c the energy
   correction of ``lobe_energy``.
+
+The factor G1(n.r)/(n.r) (``outgoing_factor``) is applied at render time, toward each receiver:
+taking it at the lobe's centre (n.r = n.i) instead made a caustic 12 % too dark, as a receiver
+off the mirror direction sees the reflector at a flatter angle, where the radiance D/(4 n.r) is
+larger (benchmarks/caustic_breakdown.py on scenes/glossy_ring.xml).
 
 r points away from the reflector (toward the receiver). Everything here is numpy/Dr.Jit in the
 pre-render step; the receiver-side integral is in ``one_bounce``.
@@ -55,6 +60,15 @@ def transmission(cos_theta, diffuse_eta):
     eta = dr.select(diffuse_eta > 0, diffuse_eta, 1.5)
     F = mi.fresnel(dr.clip(cos_theta, 0.0, 1.0), eta)[0]
     return dr.select(diffuse_eta > 0, 1.0 - F, 1.0)
+
+
+def outgoing_factor(cos_r, alpha, ggx):
+    """G1(n.r)/(n.r): the part of a glossy reflector's radiance that depends on the direction r
+    toward the receiver (Float; alpha: Float, ggx: Bool). 0 for n.r <= 0; it falls monotonically
+    from 2/alpha (GGX; Beckmann about 3.5/alpha) at grazing to 1 at n.r = 1 (alpha <= 1)."""
+    c = dr.clip(cos_r, COS_EPS, 1.0)
+    g1 = dr.select(ggx, sg.smith_g1(c, alpha, 'ggx'), sg.smith_g1(c, alpha, 'beckmann'))
+    return dr.select(cos_r > 0, g1 / c, 0.0)
 
 
 def reflected_light(face_normals, shading_normals, tri_material, incident, table):
@@ -105,7 +119,7 @@ def _glossy_lobes(i, n, cos_i, E, inv_l, table, m, k):
     lam_w = lam_d / (4.0 * c)
     ratio = lam_w * _f(inv_l)                      # lambda_w / lambda_l (0 for point lights)
     lam_r = lam_w / (1.0 + ratio)
-    scale = mu_d * G1 * G1 / (4.0 * c) / (1.0 + ratio) * lobe_energy.correction(lobe_energy.REFLECTOR, alpha, c, ggx)
+    scale = mu_d * G1 / 4.0 / (1.0 + ratio) * lobe_energy.correction(alpha, c, ggx)
     amp = _np(mi.Color3f(*E.T.astype(np.float32)) * mi.Color3f(*table['specular'][m].T.astype(np.float32))
               * F * scale)
     axis = 2.0 * cos_i[:, None] * n - i

@@ -176,7 +176,7 @@ def prepare(scene, settings: Settings) -> SceneData:
     timer = time.perf_counter()
     diag = _scene_diagonal(scene)
     tree = reflector_tree.build(tris.vertices[order], np.where(in_tree[order], tri_group[order], -1 - np.arange(N)),
-                                settings.tree_threshold, TREE_NORMAL_SCALE * diag)
+                                settings.tree_threshold, TREE_NORMAL_SCALE * diag, sn[order])
     radiance = reflector_tree.node_radiance(tree, refl.diffuse[order])
     lobes = reflector_tree.node_lobes(tree, amplitude, axis, sharpness)
     build_s = time.perf_counter() - timer
@@ -196,6 +196,9 @@ def prepare(scene, settings: Settings) -> SceneData:
     b['normal'] = f32(fn[order])
     b['bulge'] = f32(tris.bulge[order])
     b['tri_diffuse_eta'] = f32(table['diffuse_eta'][tri_mat[order]])
+    b['shading_normal'] = f32(sn[order])
+    b['reflector_alpha'] = f32(table['alpha'][tri_mat[order]])
+    b['reflector_ggx'] = f32(table['ggx'][tri_mat[order]])
     b['slot_side'] = f32(slot_keys[:, 2])
     # per element (triangles, then inner nodes)
     for side, name in enumerate(('front', 'back')):

@@ -16,6 +16,7 @@ trace time) or a float array of 0/1 "is GGX" flags (e.g. the ``'ggx'`` column of
 ``materials.material_table``), which blends the two formulas per lane.
 """
 import functools
+import itertools
 import math
 
 import drjit as dr
@@ -115,71 +116,79 @@ def warp_ndf_lobe(direction, normal, ndf_sharpness):
     return axis, ndf_sharpness / (4.0 * dr.maximum(dr.abs(cos), WARP_MIN_COS))
 
 
-#: Grids of the GGX two-lobe fit: lobe sharpness = k * 2 / alpha^2.
-_FIT_K1 = np.linspace(0.8, 3.0, 45)
-_FIT_K2 = np.linspace(0.01, 0.8, 80)
-_FIT_THETA = np.linspace(0.0, 0.5 * math.pi, 2001)[1:]
+#: SG lobes per NDF. GGX uses all of them: the second and third fit its long tail; Beckmann one.
+NDF_LOBES = 3
+#: Sharpnesses the GGX fit chooses from, as multiples of 2/alpha^2 (each lobe at least 1.5 times
+#: as sharp as the next, so that the least-squares system stays well posed).
+_FIT_GRID = np.geomspace(0.003, 3.0, 30)
+#: The fit weighs the error at theta by (D(theta)/D(0))^-_FIT_TAIL: 0 would fit where the energy
+#: is, 1 the relative error; the tail is where a glossy receiver sees a reflector's bright mirror
+#: image far off its axis.
+_FIT_TAIL = 0.8
+#: Quadrature of the fit: midpoints uniform in atan(tan(theta)/alpha), which follows D at every alpha.
+_FIT_POINTS = 400
+
+
+@functools.lru_cache(maxsize=None)
+def _fit_sharpness_sets():
+    """(C, NDF_LOBES) sharpness multiples, sharpest first, each >= 1.5 x the next."""
+    sets = np.array(list(itertools.combinations(_FIT_GRID[::-1], NDF_LOBES)))
+    return sets[np.all(sets[:, :-1] >= 1.5 * sets[:, 1:], axis=1)]
 
 
 @functools.lru_cache(maxsize=4096)
-def _ggx_two_lobes(alpha):
-    """(lam1, mu1, lam2, mu2): two SGs in the half-vector domain fitting GGX's D(h).
+def _ggx_lobes(alpha):
+    """(sharpness (K,), amplitude (K,)): K = NDF_LOBES SGs in the half-vector domain fitting GGX's D(h).
 
-    Least squares on D(theta) with the weight sin(theta) cos(theta) (so that the energy
-    int D (n.h) dh is fitted where it lies), constrained to keep that energy (1), non-negative
-    amplitudes, sharpnesses on the grids with the first lobe at least 1.5 times as sharp as the
-    second.
+    Weighted least squares on D(theta) (weight sin(theta) cos(theta) (D/D(0))^-_FIT_TAIL),
+    constrained to keep the energy int D (n.h) dh = 1 and to non-negative amplitudes, over every
+    sharpness set of ``_fit_sharpness_sets``. For alpha near 1, where D is nearly flat and no set
+    has non-negative amplitudes, one lobe 2/alpha^2, 1/(pi alpha^2).
     """
-    c = np.cos(_FIT_THETA)
-    w = np.sin(_FIT_THETA) * c
+    u = (np.arange(_FIT_POINTS) + 0.5) * (0.5 * math.pi / _FIT_POINTS)
+    theta = np.arctan(alpha * np.tan(u))
+    dtheta = alpha / np.cos(u) ** 2 / (1.0 + (alpha * np.tan(u)) ** 2) * (0.5 * math.pi / _FIT_POINTS)
+    c = np.cos(theta)
     a2 = alpha * alpha
     d = a2 / (math.pi * (c * c * (a2 - 1.0) + 1.0) ** 2)
+    energy = np.sin(theta) * c * dtheta                                # int D energy dtheta = 1/(2 pi)
+    w = energy * (d / d[0]) ** -_FIT_TAIL
     lam0 = 2.0 / a2
-    B1 = np.exp(np.outer(_FIT_K1 * lam0, c - 1.0))          # (K1, T)
-    B2 = np.exp(np.outer(_FIT_K2 * lam0, c - 1.0))          # (K2, T)
-    g11 = (B1 * B1) @ w
-    g22 = (B2 * B2) @ w
-    g12 = (B1 * w) @ B2.T                                    # (K1, K2)
-    r1, r2 = B1 @ (w * d), B2 @ (w * d)
-    n1, n2, target = B1 @ w, B2 @ w, d @ w                    # energies: the fit must keep D's
-    det = g11[:, None] * g22[None, :] - g12 * g12
-    ok = _FIT_K1[:, None] >= 1.5 * _FIT_K2[None, :]          # distinct lobes: a well-posed 2x2 system
-    det = np.where(ok, det, 1.0)
-    inv = lambda x1, x2: ((x1 * g22[None, :] - g12 * x2) / det, (g11[:, None] * x2 - g12 * x1) / det)
-    # minimise the weighted L2 error subject to n . mu = target (Lagrange multiplier nu)
-    ar1, ar2 = inv(r1[:, None], r2[None, :])
-    an1, an2 = inv(n1[:, None], n2[None, :])
-    with np.errstate(divide='ignore', invalid='ignore'):      # the masked-off pairs
-        nu = (target - (n1[:, None] * ar1 + n2[None, :] * ar2)) / (n1[:, None] * an1 + n2[None, :] * an2)
-        mu1, mu2 = ar1 + nu * an1, ar2 + nu * an2
-    ok &= np.isfinite(mu1) & np.isfinite(mu2)
-    err = (mu1 * mu1 * g11[:, None] + 2 * mu1 * mu2 * g12 + mu2 * mu2 * g22[None, :]
-           - 2 * (mu1 * r1[:, None] + mu2 * r2[None, :]))
-    residual = np.where(ok & (mu1 >= 0) & (mu2 >= 0), err, np.inf)
-    i, j = np.unravel_index(np.argmin(residual), residual.shape)
-    if not np.isfinite(residual[i, j]):      # alpha ~ 1 and above: D is nearly flat, one lobe does
-        return lam0, 1.0 / (math.pi * a2), lam0, 0.0
-    return _FIT_K1[i] * lam0, float(mu1[i, j]), _FIT_K2[j] * lam0, float(mu2[i, j])
+    sets = _fit_sharpness_sets()
+    C, K = sets.shape
+    B = np.exp(sets[:, :, None] * lam0 * (c - 1.0))                   # (C, K, T)
+    # KKT system of min (f - d)^T W (f - d) subject to n . mu = target
+    kkt = np.zeros((C, K + 1, K + 1))
+    kkt[:, :K, :K] = np.einsum('ckt,cjt->ckj', B * w, B)
+    kkt[:, :K, K] = kkt[:, K, :K] = B @ energy
+    rhs = np.concatenate([B @ (w * d), np.full((C, 1), energy @ d)], axis=1)
+    with np.errstate(all='ignore'):
+        mu = np.linalg.solve(kkt + 1e-300, rhs[..., None])[:, :K, 0]
+        err = np.einsum('ct,t->c', (np.einsum('ck,ckt->ct', mu, B) - d) ** 2, w)
+    err = np.where(np.all(mu >= 0, axis=1) & np.isfinite(err), err, np.inf)
+    best = np.argmin(err)
+    if not np.isfinite(err[best]):
+        return np.full(K, lam0), np.r_[1.0 / (math.pi * a2), np.zeros(K - 1)]
+    return sets[best] * lam0, mu[best]
 
 
 def ndf_lobes(alpha, ggx):
     """SG lobes whose sum fits a normalised isotropic NDF D(h) (half-vector domain, axis = the normal).
 
     alpha, ggx: numpy arrays (N,) of Mitsuba roughness (> 0) and 0/1 (GGX). Returns
-    ``(sharpness, amplitude)``, each (N, 2) float64. Beckmann: one lobe, sharpness 2/alpha^2 and
-    amplitude 1/(pi alpha^2) (tan^2 ~ 2(1 - cos); the second lobe has amplitude 0). GGX: two lobes
-    (``_ggx_two_lobes``): its long tails need the second, broad one; the fit's relative L2 error is
-    about 3 % where one lobe has 24-28 % (alpha 0.05-0.5).
+    ``(sharpness, amplitude)``, each (N, NDF_LOBES) float64. Beckmann: one lobe, sharpness
+    2/alpha^2 and amplitude 1/(pi alpha^2) (tan^2 ~ 2(1 - cos); the other lobes have amplitude 0).
+    GGX: ``_ggx_lobes``, whose broad lobes follow its long tail to about 45 degrees of half-vector
+    angle (within 15 % at alpha 0.1; two lobes fell to 0.4 of D at 30 degrees, one lobe misses
+    24-28 % of D's shape).
     """
     alpha = np.atleast_1d(np.asarray(alpha, np.float64))
     ggx = np.broadcast_to(np.atleast_1d(np.asarray(ggx)) > 0, alpha.shape)
-    lam = np.zeros(alpha.shape + (2,))
-    mu = np.zeros(alpha.shape + (2,))
-    lam[:, 0] = lam[:, 1] = 2.0 / (alpha * alpha)
+    lam = np.repeat((2.0 / (alpha * alpha))[:, None], NDF_LOBES, axis=1)
+    mu = np.zeros(alpha.shape + (NDF_LOBES,))
     mu[:, 0] = 1.0 / (math.pi * alpha * alpha)
     for n in np.nonzero(ggx)[0]:
-        l1, m1, l2, m2 = _ggx_two_lobes(round(float(alpha[n]), 6))
-        lam[n], mu[n] = (l1, l2), (m1, m2)
+        lam[n], mu[n] = _ggx_lobes(round(float(alpha[n]), 6))
     return lam, mu
 
 

@@ -12,7 +12,7 @@ segmented sort (numpy lexsort), so the build is O(N log^2 N) in numpy operations
 
 Node statistics are then combined bottom-up from the children (`combine`): area, area-weighted
 centre, area vector sum(A n), bounding box, positional covariance (the triangles' own extent
-included), normal cone, and the member nearest the centre (the node's representative). Radiance and
+included), normal cone (holding the face and shading normals), and the member nearest the centre (the node's representative). Radiance and
 reflected lobes are aggregated the same way by `node_radiance` and `node_lobes`.
 """
 from dataclasses import dataclass
@@ -33,7 +33,8 @@ class Tree:
     centre: np.ndarray      # (E, 3) area-weighted mean centroid
     area_vector: np.ndarray  # (E, 3) sum of A n (face normals); |.|/area is the node's flatness
     normal: np.ndarray      # (E, 3) unit area vector (the mean normal)
-    cone: np.ndarray        # (E,) half-angle (rad) of a cone about `normal` holding every face normal
+    cone: np.ndarray        # (E,) half-angle (rad) of a cone about `normal` holding every face
+                            # (and shading) normal
     box_lo: np.ndarray      # (E, 3)
     box_hi: np.ndarray      # (E, 3)
     covariance: np.ndarray  # (E, 3, 3) positional covariance of the area (m^2)
@@ -97,9 +98,11 @@ class Tree:
             yield self.n_triangles + nodes, np.stack([self.left[nodes], self.right[nodes]], axis=1)
 
 
-def build(vertices, groups, threshold, normal_scale):
+def build(vertices, groups, threshold, normal_scale, shading_normals=None):
     """Build the forest. vertices: (N, 3, 3) world-space triangles; groups: (N,) mesh id of each;
-    normal_scale: length (m) that a unit normal counts for in the 6-D split points."""
+    normal_scale: length (m) that a unit normal counts for in the 6-D split points;
+    shading_normals: (N, 3) unit shading normals at the centroids, which the normal cones then
+    hold as well (default: the face normals)."""
     N = len(vertices)
     e1, e2 = vertices[:, 1] - vertices[:, 0], vertices[:, 2] - vertices[:, 0]
     cross = np.cross(e1, e2)
@@ -152,6 +155,9 @@ def build(vertices, groups, threshold, normal_scale):
     tree = Tree(n_triangles=N, left=cat(left, np.int64), right=cat(right, np.int64),
                 depth=cat(depth, np.int64), roots=np.array(roots, np.int64), loose=loose,
                 **_leaf_statistics(vertices, centroid, normal, area, n_nodes))
+    if shading_normals is not None:     # a leaf's cone about its face normal holds its shading normal
+        cos = np.clip(np.einsum('ij,ij->i', normal, shading_normals), -1.0, 1.0)
+        tree.cone[:N] = np.arccos(cos)
     combine(tree)
     return tree
 

@@ -181,9 +181,10 @@ def test_roughconductor(dist, alpha):
         assert np.all(rel(implied_fcos(m, wi, wo), ref)[big] < 2e-4)        # the form is exact
         # SG lobe: exact at the peak; near it (half a lobe width off) within the stated tolerance
         peak = np.array([[-wi[0], -wi[1], wi[2]]])
-        # Beckmann's single lobe is exact at the peak; GGX's two least-squares lobes trade a few
-        # per cent there for the shape (their L2 error is ~3 %, one lobe's 24-28 %: test_sg)
-        peak_tol = 1e-4 if dist == "beckmann" else 0.05
+        # Beckmann's single lobe is exact at the peak; GGX's lobes, fitted with weight on the long
+        # tail, trade a few per cent there for the shape (measured 5.1 % low at alpha 0.1; their L2
+        # error is ~3 %, one lobe's 24-28 %: test_sg)
+        peak_tol = 1e-4 if dist == "beckmann" else 0.06
         assert np.all(rel(implied_fcos(m, wi, peak, lobe=True), mitsuba_fcos(bsdf, wi, peak)) < peak_tol)
         width = 1.0 / math.sqrt(lam / (4 * math.cos(t)))
         near = np.array([unit(t + s * 0.5 * width, math.pi) if k == 0 else
@@ -348,8 +349,8 @@ def test_material_table():
     tab = material_table(mats)
     assert set(tab) == {"diffuse", "specular", "alpha", "ggx", "eta", "k", "diffuse_eta", "twosided",
                         "ndf_sharpness", "ndf_amplitude"}
-    assert tab["ndf_sharpness"].shape == tab["ndf_amplitude"].shape == (3, 2)
-    assert tab["ndf_amplitude"][0, 1] == 0 and tab["ndf_amplitude"][1, 1] > 0     # Beckmann 1 lobe, GGX 2
+    assert tab["ndf_sharpness"].shape == tab["ndf_amplitude"].shape == (3, sg.NDF_LOBES)
+    assert np.all(tab["ndf_amplitude"][0, 1:] == 0) and np.all(tab["ndf_amplitude"][1] > 0)  # Beckmann 1 lobe, GGX all
     assert all(v.dtype == np.float32 for v in tab.values())
     for key in ("diffuse", "specular", "eta", "k"):
         assert tab[key].shape == (3, 3)

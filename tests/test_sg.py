@@ -206,10 +206,15 @@ def test_ndf_lobes_fit_the_ndf(dist):
         d = _ndf(c, a, dist)
         l2 = math.sqrt(np.sum(w * (fit - d) ** 2) / np.sum(w * d * d))
         norm = np.sum(w * fit)
-        if dist == "ggx":       # two lobes: the single lobe's 24-28 % shape error is gone
-            assert l2 < 0.05 and abs(norm - 1) < 0.09, (a, l2, norm)
+        if dist == "ggx":       # the single lobe's 24-28 % shape error is gone; measured l2 <= 0.03
+            assert l2 < 0.04 and abs(norm - 1) < 0.01, (a, l2, norm)
+            # the long tail, out to tan(theta) = 3 alpha (70 % of the energy lies inside it, and
+            # a glossy receiver sees a reflector's mirror image there): within 15 % of D
+            # (the two-lobe fit was 41 % off there at alpha = 0.1)
+            tail = np.tan(th) <= 3 * a
+            assert np.all(np.abs(fit[tail] / d[tail] - 1) < 0.15), a
         else:                   # one lobe, 2/alpha^2 and 1/(pi alpha^2): good while alpha is small
-            assert m[1] == 0 and np.isclose(l[0], 2 / a ** 2) and np.isclose(m[0], 1 / (math.pi * a * a))
+            assert np.all(m[1:] == 0) and np.isclose(l[0], 2 / a ** 2) and np.isclose(m[0], 1 / (math.pi * a * a))
             assert (l2 < 0.1 and abs(norm - 1) < 0.05) or a > 0.4, (a, l2, norm)
 
 
@@ -258,6 +263,26 @@ def test_smith_g1_matches_mitsuba(dist, alpha):
     assert np.allclose(got64, ref, atol=2e-6)
     # below the surface: 0 (Mitsuba would mirror the direction when m is on the same side)
     assert np.all(sg.smith_g1(mi.Float([-0.5, 0.0]), mi.Float(alpha), dist).numpy() == 0.0)
+
+
+@pytest.mark.parametrize("dist", ["beckmann", "ggx"])
+def test_outgoing_factor_falls_from_grazing_to_normal(dist):
+    """G1(n.r)/(n.r), Mitsuba's smith_g1 over the cosine: what the reflector's radiance holds
+    toward each receiver. The cut's bound takes it at the ends of a cosine range, so it must fall
+    monotonically over (0, 1]; it is bounded at grazing and 0 behind the surface."""
+    from mitsuba_sgreflect.reflected_light import outgoing_factor
+    c = np.linspace(1e-3, 1.0, 2000)
+    for alpha in (0.01, 0.1, 0.3, 0.6, 1.0):
+        ours = outgoing_factor(mi.Float(c), mi.Float(alpha), mi.Bool(dist == "ggx")).numpy()
+        dist_mi = mi.MicrofacetDistribution(getattr(mi.MicrofacetType, dist.capitalize() if dist == "beckmann"
+                                                    else "GGX"), alpha)
+        w = mi.Vector3f(np.sqrt(1 - c * c), 0 * c, c)
+        g1 = dist_mi.smith_g1(w, mi.Vector3f(0, 0, 1)).numpy()
+        assert np.allclose(ours, g1 / c, rtol=2e-3, atol=1e-4), alpha
+        assert np.all(np.diff(ours) <= 1e-5 * ours[:-1]), alpha
+        assert ours[0] < 4.0 / alpha and np.isclose(ours[-1], 1.0, atol=1e-5)
+    behind = outgoing_factor(mi.Float(-0.3, 0.0), mi.Float(0.1), mi.Bool(dist == "ggx")).numpy()
+    assert np.all(behind == 0)
 
 
 def test_fresnel_dielectric_limit():

@@ -72,6 +72,29 @@ def test_tree_invariants():
         assert all(t in tree.members(g) for t, g in zip(targets, grand))
 
 
+def test_normal_cones_hold_the_shading_normals():
+    """Given shading normals (up to 30 degrees off the faces), every node's cone holds its
+    members' shading normals as well as their face normals (the cut bounds the reflectors'
+    outgoing factor, taken with the shading normal, over it)."""
+    rng = np.random.default_rng(4)
+    V, groups = _soup(rng, [600])
+    cross = np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0])
+    face = cross / np.linalg.norm(cross, axis=1, keepdims=True)
+    shading = face + 0.5 * rng.uniform(-1, 1, face.shape)
+    shading /= np.linalg.norm(shading, axis=1, keepdims=True)
+    tree = reflector_tree.build(V, groups, threshold=200, normal_scale=0.5, shading_normals=shading)
+    plain = reflector_tree.build(V, groups, threshold=200, normal_scale=0.5)
+    N = len(V)
+    outside = 0
+    for e in range(N, N + tree.n_nodes):
+        m = tree.members(e)
+        for normals in (face, shading):
+            angle = np.arccos(np.clip(normals[m] @ tree.normal[e], -1, 1))
+            assert np.all(angle <= tree.cone[e] + 1e-9)
+        outside += np.any(np.arccos(np.clip(shading[m] @ plain.normal[e], -1, 1)) > plain.cone[e] + 1e-9)
+    assert outside > 0.5 * tree.n_nodes      # the face-normal cones alone would not hold them
+
+
 def test_node_radiance_and_lobes_aggregate_their_members():
     rng = np.random.default_rng(4)
     V, groups = _soup(rng, [400])
