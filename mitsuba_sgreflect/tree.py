@@ -12,8 +12,9 @@ segmented sort (numpy lexsort), so the build is O(N log^2 N) in numpy operations
 
 Node statistics are then combined bottom-up from the children (`combine`): area, area-weighted
 centre, area vector sum(A n), bounding box, positional covariance (the triangles' own extent
-included), normal cone (holding the face and shading normals), and the member nearest the centre (the node's representative). Radiance and
-reflected lobes are aggregated the same way by `node_radiance` and `node_lobes`.
+included), normal cone (holding the face and shading normals), and the member nearest the centre
+(the node's representative). Radiance and reflected lobes are aggregated the same way by
+`node_radiance` and `node_lobes`.
 """
 from dataclasses import dataclass
 
