@@ -24,7 +24,6 @@ the receiver's smooth factors taken in one direction. Point and spot lights only
 from the light is not tested in 2-4 (pick a pixel whose reflectors are lit).
 """
 import argparse
-from types import SimpleNamespace
 
 import numpy as np
 import mitsuba as mi
@@ -101,10 +100,15 @@ def main():
     d = P - x
     dist = np.linalg.norm(d, axis=1)
     w = d / dist[:, None]
-    # the receiver's diffuse BSDF times its cosine toward each point, Mitsuba's own
     M = len(P)
+
+    def receiver_f(d):
+        """The receiver's diffuse BSDF times its cosine toward directions d (K, 3), Mitsuba's own."""
+        si_d = dr.gather(mi.SurfaceInteraction3f, si, dr.zeros(mi.UInt32, len(d)))
+        return np.asarray(si_d.bsdf().eval(component_context(DIFFUSE), si_d, si_d.to_local(_vec(d))).numpy()).reshape(3, -1).T
+
+    f_x = receiver_f(w)
     si_x = dr.gather(mi.SurfaceInteraction3f, si, dr.zeros(mi.UInt32, M))
-    f_x = np.asarray(si_x.bsdf().eval(component_context(DIFFUSE), si_x, si_x.to_local(_vec(w))).numpy()).reshape(3, -1).T
     # which points the receiver sees, and the reflector's surface there
     hit = scene.ray_intersect(si_x.spawn_ray(_vec(w)))
     seen = np.abs(np.asarray(hit.t.numpy()) - dist) < 1e-3 * np.maximum(dist, 1e-3)
@@ -142,18 +146,10 @@ def main():
         mi.Float(-side[s] * np.einsum('ij,ij->i', n_s[t], d)), dr.gather(mi.Float, alpha, mi.UInt32(t)),
         dr.gather(mi.Bool, ggx, mi.UInt32(t))).numpy())
 
-    def receiver_f(d):
-        """The receiver's diffuse BSDF times its cosine toward directions d (K, 3), Mitsuba's."""
-        si_d = dr.gather(mi.SurfaceInteraction3f, si, dr.zeros(mi.UInt32, len(d)))
-        return np.asarray(si_d.bsdf().eval(component_context(DIFFUSE), si_d, si_d.to_local(_vec(d))).numpy()).reshape(3, -1).T
-
     # the model's SG radiance: with its smooth factors at every point, and in one direction per
     # triangle (omega*, as the model takes them, and the SG-weighted mean direction over the triangle)
-    cen = V.mean(axis=1)
-    w_c = (cen - x) / np.linalg.norm(cen - x, axis=1, keepdims=True)
-    radius = np.sqrt(np.max(np.sum((V - cen[:, None]) ** 2, axis=2), axis=1))
-    sin_r = np.minimum(radius / np.linalg.norm(cen - x, axis=1), 1.0)
-    view = SimpleNamespace(w=_vec(w_c), cos_radius=mi.Float(np.sqrt(1 - sin_r ** 2).astype(np.float32)))
+    p_x = dr.gather(mi.Point3f, si.p, dr.zeros(mi.UInt32, N))
+    view = one_bounce._reflector(b, mi.UInt32(np.arange(N)), mi.Point3d(p_x), p_x, mi.Bool(True))
     model_sg, one_dir = np.zeros(3), {"omega*": np.zeros(3), "mean": np.zeros(3)}
     for s in range(S):
         live = (amp[tri, s].max(axis=1) > 0) & (lam[tri, s] < 1e30)
