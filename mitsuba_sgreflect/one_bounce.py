@@ -2,7 +2,8 @@
 
 For a receiver x (normal n, direction o toward the camera) and a reflector triangle T seen from x
 as the spherical triangle Omega_T, with omega* the direction in which the smooth factors are taken
-(the centroid direction, turned toward the lobe's axis for lobes sharp against the triangle):
+(the centroid direction, turned toward the lobe's axis for lobes sharp against the triangle; over
+triangles seen wider than MEAN_DIRECTION_RADIUS, the lobe's mean direction over Omega_T):
 
   diffuse -> diffuse  L_d T(n_T.r) k_d/pi T(n.omega*) T(n.o) max(0, n . Gamma_T)   (Gamma_T exact)
   diffuse -> glossy   L_d T(n_T.r) H(omega*) S_T(p_x, lambda_x)
@@ -21,6 +22,7 @@ a scene lacks are not traced at all. Directions point away from the surface they
 """
 from dataclasses import dataclass
 import functools
+import math
 import operator
 
 import drjit as dr
@@ -101,6 +103,10 @@ def receiver(si, buffers, active):
 #: A lobe whose value at the triangle's closest direction is below this fraction of its peak
 #: is skipped (its contribution is bounded by CULL x peak x solid angle).
 CULL = 1e-5
+#: Triangles seen from the receiver with an angular radius above this (rad) take their smooth
+#: factors in the SG-weighted mean direction over the triangle (``_lobe_over_triangle``).
+MEAN_DIRECTION_RADIUS = 0.3
+_COS_MEAN_DIRECTION_RADIUS = math.cos(MEAN_DIRECTION_RADIUS)
 #: Receiver-visibility shadow rays aim at the centroid and at these points toward each vertex
 #: (barycentric weight of the vertex).
 VIS_TOWARD_VERTEX = 0.6
@@ -174,6 +180,45 @@ def _peak_direction(T, axis, sharpness):
     return dr.normalize(T.w * dr.cos(step) + turn * dr.sin(step))
 
 
+def _lobe_over_triangle(T, axis, sharpness, pieces, active):
+    """(S_T, omega) of one lobe over triangle T: the SG integral (Float) and the direction in which
+    the term's smooth factors are taken.
+
+    omega is ``_peak_direction``'s omega*, except over triangles seen wider than
+    MEAN_DIRECTION_RADIUS, where the smooth factors vary too much across the triangle for a
+    heuristic direction: there it is the SG-weighted mean direction m = int_T w G(w) dw, the
+    gradient of F(q) = int_T exp(w.q - lambda) dw at q = lambda p, by forward differences of S_T
+    along the lobe's own frame (steps of 0.003 max(1, sqrt(lambda)) in q: the step's bias, from
+    the second moment, was up to 6 degrees at 0.1). S_T and the three stepped integrals are one
+    symbolic loop over a single traced S_T, which runs once on the other lanes, so the kernel
+    holds one copy of the SG integral per term. Measured against quadrature: within 0.5 degrees of the mean direction, where
+    omega* was up to 75 degrees off (tests/test_triangle.py); on the ring's caustic near its foot
+    the one-direction error went from -14 % to -4 % (benchmarks/caustic_breakdown.py).
+    """
+    axis, lam = mi.Vector3d(axis), mi.Float64(sharpness)      # axis: unit (0 on inactive lanes)
+    wide_view = T.cos_radius < _COS_MEAN_DIRECTION_RADIUS
+    across = mi.coordinate_system(axis)
+    h = 0.003 * dr.maximum(dr.sqrt(lam), 1.0)
+    run = lambda k, S: active & ((k == 0) | ((k < 4) & (S > 0) & wide_view))
+
+    def body(k, S, m):
+        # k = 0: S_T itself; k = 1, 2, 3: F after a step h along across[0], across[1], the axis
+        step, along = k > 0, k == 3
+        e = mi.Vector3d(dr.select(k == 1, across[0], dr.select(k == 2, across[1], axis)))
+        lam_k = dr.select(step, dr.select(along, lam + h, dr.sqrt(lam * lam + h * h)), lam)
+        # exp(|q + h e| - lambda): h exactly along the axis, h^2 / (|q + h e| + lambda) across it
+        grow = dr.select(step, dr.select(along, h, h * h / (lam_k + lam)), 0.0)
+        axis_k = dr.select(step, (axis * lam + e * h) / lam_k, axis)
+        F = dr.exp(grow) * mi.Float64(_sg_integral(T, axis_k, lam_k, pieces, run(k, S)))
+        return k + 1, dr.select(step, S, mi.Float(F)), dr.select(step, m + e * ((F - mi.Float64(S)) / h), m)
+
+    _, S, m = dr.while_loop((mi.UInt32(0), mi.Float(0.0), mi.Vector3d(0.0)), lambda k, S, m: run(k, S), body,
+                            labels=('k', 'S', 'm'), label='sgreflect_lobe_over_triangle')
+    mean = mi.Vector3f(m)
+    wide = active & (S > 0) & wide_view & (dr.squared_norm(mean) > 0)
+    return S, dr.select(wide, dr.normalize(mean), _peak_direction(T, mi.Vector3f(axis), mi.Float(sharpness)))
+
+
 def _sg_integral(T, axis, sharpness, pieces, active):
     """S_T for the lanes in `active` (Float32 result); a real branch, so whole skipped packets cost nothing."""
     return dr.if_stmt((mi.Vector3d(axis), mi.Float64(sharpness)), active,
@@ -214,8 +259,7 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
             term += dr.select(dd, rec.diffuse_factor(T.w) * dr.maximum(dr.dot(rec.n, gamma), 0.0), 0.0)
         if fx['diffuse_glossy']:
             for lam, mu, on_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, dg):
-                w = _peak_direction(T, rec.lobe_axis, lam)
-                S = _sg_integral(T, rec.lobe_axis, lam, pieces, on_k & (seen > 0))
+                S, w = _lobe_over_triangle(T, rec.lobe_axis, lam, pieces, on_k & (seen > 0))
                 term += rec.glossy_factor(w) * (mu * S)
         L += Ld * term * dr.maximum(seen, 0.0)
 
@@ -241,8 +285,7 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
             seen = visibility_for(seen, functools.reduce(operator.or_, gg, gd))
             term = mi.Color3f(0.0)
             if fx['glossy_diffuse']:
-                S = _sg_integral(T, axis, lam, pieces, gd & (seen > 0))
-                w = _peak_direction(T, axis, lam)
+                S, w = _lobe_over_triangle(T, axis, lam, pieces, gd & (seen > 0))
                 term += rec.diffuse_factor(w) * (dr.maximum(dr.dot(rec.n, w), 0.0) * toward(w) * S)
             if fx['glossy_glossy']:
                 for lam_x, mu, on_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gg):
@@ -250,8 +293,7 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
                     # differences of large numbers (ALGORITHM.md §2.2)
                     p, lam_p, log_mu = sg.sg_product(mi.Vector3d(axis), mi.Float64(lam),
                                                      mi.Vector3d(rec.lobe_axis), mi.Float64(lam_x))
-                    S = _sg_integral(T, p, lam_p, pieces, on_k & (seen > 0))
-                    w = _peak_direction(T, mi.Vector3f(p), mi.Float(lam_p))
+                    S, w = _lobe_over_triangle(T, p, lam_p, pieces, on_k & (seen > 0))
                     term += rec.glossy_factor(w) * (mu * toward(w) * S * mi.Float(dr.exp(log_mu)))
             return s + 1, seen, acc + A * term * dr.maximum(seen, 0.0)
         _, _, L = dr.while_loop((mi.UInt32(0), seen, L), lambda s, seen, acc: on & (s < data.n_slots), body,

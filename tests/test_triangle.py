@@ -6,6 +6,9 @@ point, clamped into the triangle), geometrically graded radial Gauss-Legendre pa
 uniform Gauss-Legendre panels along the opposite edge.  It shares no code or formula with the
 fan/zonal-profile implementation under test.
 """
+import math
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import drjit as dr
@@ -13,6 +16,7 @@ import mitsuba as mi
 
 mi.set_variant("llvm_ad_rgb")
 
+from mitsuba_sgreflect import one_bounce  # noqa: E402
 from mitsuba_sgreflect.triangle import (  # noqa: E402
     solid_angle, vector_irradiance, sg_triangle_integral)
 
@@ -53,7 +57,8 @@ def _closest_in_triangle(P, V):
 
 
 def quad_sg(V, p, lam, center="auto", n_s_pan=8, n_r_pan=34):
-    """Oracle: (S, Omega, Gamma) for triangles V (N,3,3) seen from the origin, SG axis p, lam.
+    """Oracle: (S, Omega, Gamma, M) for triangles V (N,3,3) seen from the origin, SG axis p, lam;
+    M = int_T w G(w) dw, the SG's first moment over the triangle.
 
     Integrates over the planar triangle with a Duffy split about a centre point."""
     V = np.asarray(V, float)
@@ -77,7 +82,7 @@ def quad_sg(V, p, lam, center="auto", n_s_pan=8, n_r_pan=34):
         P = np.asarray(center, float)
     s_x, s_w = _panels(np.linspace(0.0, 1.0, n_s_pan + 1))
     r_x, r_w = _panels(np.concatenate([[0.0], 2.0 ** -np.arange(n_r_pan, -1, -1.0)]))
-    S, Om, G = np.zeros(N), np.zeros(N), np.zeros((N, 3))
+    S, Om, G, M = np.zeros(N), np.zeros(N), np.zeros((N, 3)), np.zeros((N, 3))
     for k in range(3):
         A, B = V[:, k], V[:, (k + 1) % 3]
         jac = np.linalg.norm(np.cross(A - P, B - A), axis=1)          # 2 * sub-triangle area
@@ -93,13 +98,14 @@ def quad_sg(V, p, lam, center="auto", n_s_pan=8, n_r_pan=34):
         S += np.einsum("nsr->n", w * np.exp(ex))
         Om += np.einsum("nsr->n", w)
         G += np.einsum("nsr,nsrk->nk", w, om)
-    return S, Om, G
+        M += np.einsum("nsr,nsrk->nk", w * np.exp(ex), om)
+    return S, Om, G, M
 
 
 def quad_sg_chunked(V, p, lam, chunk=16, **kw):
     out = [quad_sg(V[i:i + chunk], p[i:i + chunk], lam[i:i + chunk], **kw)
            for i in range(0, len(V), chunk)]
-    return tuple(np.concatenate([o[j] for o in out]) for j in range(3))
+    return tuple(np.concatenate([o[j] for o in out]) for j in range(4))
 
 
 def vos_numpy(V):
@@ -195,8 +201,8 @@ N_RANDOM = 300
 @pytest.fixture(scope="module")
 def random_set():
     V, p, lam = random_cases(N_RANDOM, seed=12345)
-    ref, om_q, g_q = quad_sg_chunked(V, p, lam)
-    return V, p, lam, ref, om_q, g_q
+    ref, om_q, g_q, m_q = quad_sg_chunked(V, p, lam)
+    return V, p, lam, ref, om_q, g_q, m_q
 
 
 # ------------------------------------------------------------------------------------------------
@@ -204,16 +210,16 @@ def random_set():
 # ------------------------------------------------------------------------------------------------
 def test_oracle_selfcheck(random_set):
     """The quadrature's solid angle equals the closed form; refining it changes S by < 1e-6."""
-    V, p, lam, ref, om_q, _ = random_set
+    V, p, lam, ref, om_q, *_ = random_set
     assert np.allclose(om_q, vos_numpy(V), rtol=1e-10)
     sl = slice(0, 24)
-    ref2, _, _ = quad_sg(V[sl], p[sl], lam[sl], n_s_pan=16, n_r_pan=44)
+    ref2, *_ = quad_sg(V[sl], p[sl], lam[sl], n_s_pan=16, n_r_pan=44)
     keep = ref[sl] > 1e-4 * om_q[sl]
     assert np.max(np.abs(ref2 - ref[sl])[keep] / ref[sl][keep]) < 1e-6
 
 
 def test_solid_angle_and_vector_irradiance(random_set):
-    V, p, lam, ref, om_q, g_q = random_set
+    V, p, lam, ref, om_q, g_q, _ = random_set
     om, G = run_geo(V)
     assert np.all(np.isfinite(om)) and np.all(om >= 0)
     assert np.allclose(om, om_q, rtol=1e-9, atol=0)
@@ -237,7 +243,7 @@ def test_lambda_zero_is_solid_angle(random_set):
 
 
 def test_random_accuracy_pieces3(random_set):
-    V, p, lam, ref, om_q, _ = random_set
+    V, p, lam, ref, om_q, *_ = random_set
     S = run_S(V, p, lam, pieces=3)
     assert np.all(np.isfinite(S)) and np.all(S >= 0)
     assert np.all(S <= om_q * (1 + 1e-9))
@@ -251,7 +257,7 @@ def test_random_accuracy_pieces3(random_set):
 
 
 def test_pieces_improve(random_set):
-    V, p, lam, ref, om_q, _ = random_set
+    V, p, lam, ref, om_q, *_ = random_set
     stats = []
     for K in (1, 2, 3, 4):
         err = rel_errors(run_S(V, p, lam, pieces=K), ref, om_q)
@@ -283,7 +289,7 @@ def _check(V, p, lam, rtol, pieces=3, center="auto", atol_rel_omega=1e-6):
     p = _unit(np.atleast_2d(np.asarray(p, float)))
     lam = np.atleast_1d(np.asarray(lam, float))
     S = run_S(V, p, lam, pieces=pieces)
-    ref, om_q, _ = quad_sg(V, p, lam, center=center)
+    ref, om_q, *_ = quad_sg(V, p, lam, center=center)
     assert np.all(np.isfinite(S)) and np.all(S >= 0)
     tol = rtol * ref + atol_rel_omega * om_q
     assert np.all(np.abs(S - ref) <= tol), (S, ref, np.abs(S - ref) / np.maximum(ref, 1e-300))
@@ -291,6 +297,34 @@ def _check(V, p, lam, rtol, pieces=3, center="auto", atol_rel_omega=1e-6):
 
 
 BASE_TRI = np.array([[0.3, -0.2, 2.0], [-0.25, -0.15, 2.2], [0.05, 0.35, 1.9]])
+
+
+def test_mean_direction_over_wide_triangles(random_set):
+    """one_bounce takes a lobe's smooth factors over a triangle seen wider than
+    MEAN_DIRECTION_RADIUS in the SG-weighted mean direction M/|M|, M = int_T w G(w) dw, from
+    forward differences of S_T: against the quadrature's first moment. Narrower triangles keep
+    omega* (``_peak_direction``)."""
+    V, p, lam, ref, om_q, _, m_q = random_set
+    cen = _unit(V.mean(1))
+    sin_r = np.minimum(np.max(np.linalg.norm(V - V.mean(1, keepdims=True), axis=2), axis=1)
+                       / np.linalg.norm(V.mean(1), axis=1), 1.0)
+    T = SimpleNamespace(a=[_v3(V[:, k]) for k in range(3)], w=mi.Vector3f(*cen.T.astype(np.float32)),
+                        cos_radius=mi.Float(np.sqrt(1 - sin_r ** 2).astype(np.float32)))
+    axis, sharp = mi.Vector3f(*p.T.astype(np.float32)), mi.Float(lam.astype(np.float32))
+    S, w = one_bounce._lobe_over_triangle(T, axis, sharp, 3, mi.Bool(True))
+    assert np.allclose(S.numpy(), one_bounce._sg_integral(T, axis, sharp, 3, mi.Bool(True)).numpy(), rtol=1e-6)
+    w, peak = (np.asarray(d.numpy(), np.float64).reshape(3, -1).T
+               for d in (w, one_bounce._peak_direction(T, axis, sharp)))
+    wide = np.asarray(T.cos_radius.numpy()) < math.cos(one_bounce.MEAN_DIRECTION_RADIUS)
+    assert wide.sum() > 40
+    assert np.allclose(w[~wide], peak[~wide])
+    keep = wide & (ref > 1e-3 * om_q)
+    mean = _unit(m_q[keep])
+    angle, off = (np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", d[keep], mean), -1, 1))) for d in (w, peak))
+    print(f"{keep.sum()} wide cases: angle to the mean direction p90 {np.percentile(angle, 90):.3f}, "
+          f"max {angle.max():.3f} deg (omega*: p90 {np.percentile(off, 90):.1f}, max {off.max():.1f})")
+    assert keep.sum() > 30 and np.percentile(angle, 90) < 0.5 and angle.max() < 2.0   # measured 0.23, 0.54
+    assert off.max() > 10.0     # what the test would see if the mean direction were not taken
 
 
 def test_sharpness_extremes():
