@@ -191,9 +191,10 @@ def _lobe_over_triangle(T, axis, sharpness, pieces, active):
     along the lobe's own frame (steps of 0.003 max(1, sqrt(lambda)) in q: the step's bias, from
     the second moment, was up to 6 degrees at 0.1). S_T and the three stepped integrals are one
     symbolic loop over a single traced S_T, which runs once on the other lanes, so the kernel
-    holds one copy of the SG integral per term. Measured against quadrature: within 0.5 degrees of the mean direction, where
-    omega* was up to 75 degrees off (tests/test_triangle.py); at a caustic point near the ring's foot
-    the model went from -16.4 % to -6.9 % of the truth (benchmarks/caustic_breakdown.py, first version).
+    holds one copy of the SG integral per term. Measured against quadrature: within 0.5 degrees
+    of the mean direction, where omega* was up to 75 degrees off (tests/test_triangle.py); at a
+    caustic point near the ring's foot the model went from -16.4 % to -6.9 % of the truth
+    (benchmarks/caustic_breakdown.py).
     """
     axis, lam = mi.Vector3d(axis), mi.Float64(sharpness)      # axis: unit (0 on inactive lanes)
     wide_view = T.cos_radius < _COS_MEAN_DIRECTION_RADIUS
