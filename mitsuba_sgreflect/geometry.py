@@ -2,13 +2,16 @@
 
 Meshes (PLY, OBJ, ``rectangle``, ``cube``, merged meshes) are read as they are; Mitsuba's analytic
 ``sphere``, ``disk`` and ``cylinder`` are tessellated finely enough that their facets are far below
-the size the one-bounce model needs (which `subdivide` then enforces). Triangles keep their vertex
-normals so that a subdivided smooth mesh still reflects with interpolated (shading) normals.
+the size the one-bounce model needs (which `subdivide` then enforces), each facet turned to the
+side of the normal Mitsuba gives the shape there (``flip_normals`` included). Triangles keep their
+vertex normals so that a subdivided smooth mesh still reflects with interpolated (shading) normals.
 """
 from dataclasses import dataclass
 
 import numpy as np
 import mitsuba as mi
+
+from .device_arrays import to_device
 
 #: Tessellation of analytic shapes: segments around the axis and rings along it.
 SPHERE_SEGMENTS, SPHERE_RINGS = 48, 24
@@ -90,6 +93,8 @@ def shape_triangles(shape):
             N = np.asarray(shape.vertex_normals_buffer().numpy(), np.float64).reshape(-1, 3)[F]
         else:
             N = None
+        if shape.has_flipped_normals():       # Mitsuba negates the face and shading normals
+            tri, N = tri[:, ::-1], None if N is None else -N[:, ::-1]
         return _with_normals(tri, N, 0.0)
     kind = shape.class_name()
     local = {'Sphere': _unit_sphere, 'Disk': _unit_disk, 'Cylinder': _unit_cylinder}.get(kind)
@@ -104,7 +109,29 @@ def shape_triangles(shape):
     # curved axes only: x, y for a cylinder; the disk is flat).
     scales = np.linalg.norm(M[:3, :3], axis=0)
     curvature = {'Sphere': 1.0 / scales.min(), 'Cylinder': 1.0 / scales[:2].min(), 'Disk': 0.0}[kind]
-    return _with_normals(Pw[F], Nw[F], curvature)
+    tri, N = _oriented_like(shape, Pw[F], Nw[F])
+    return _with_normals(tri, N, curvature)
+
+
+def _oriented_like(shape, tri, N):
+    """Triangles (n, 3, 3) and vertex normals of a tessellated analytic shape, each turned to the
+    side of the normal Mitsuba gives the shape there (which ``flip_normals``, a mirroring
+    ``to_world`` and each shape's own parametrisation decide). Mitsuba's normal is read with a ray
+    from one edge length off each facet's centroid back along its face normal (farther than the
+    facet's sagitta, so it meets the surface next to the facet from either side)."""
+    c = tri.mean(axis=1)
+    fn = _normalize(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+    h = np.linalg.norm(tri[:, 1] - tri[:, 0], axis=1) + np.linalg.norm(tri[:, 2] - tri[:, 0], axis=1)
+    vec = lambda a: mi.Vector3f(*(to_device(mi.Float, a[:, k]) for k in range(3)))
+    ray = mi.Ray3f(mi.Point3f(vec(c + h[:, None] * fn)), vec(-fn), to_device(mi.Float, 2.0 * h))
+    si = shape.ray_intersect(ray)
+    m = np.asarray(si.n.numpy(), np.float64).reshape(3, -1).T
+    hit = np.asarray(si.is_valid().numpy(), bool)
+    turn = hit & (np.einsum('ij,ij->i', fn, m) < 0)
+    tri = np.where(turn[:, None, None], tri[:, ::-1], tri)
+    N = np.where(turn[:, None, None], N[:, ::-1], N)
+    away = hit[:, None] & (np.einsum('ikj,ij->ik', N, m) < 0)
+    return tri, np.where(away[..., None], -N, N)
 
 
 def _with_normals(tri, N, curvature):
@@ -128,7 +155,10 @@ def _grid(nu, nv, f):
     idx = np.arange((nu + 1) * (nv + 1)).reshape(nu + 1, nv + 1)
     a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
     F = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
-    return P, N, F
+    # the cells at a pole or centre collapse one of their triangles to a segment: drop it here, where
+    # its area is exactly 0 (after a transform, rounding would leave a sliver with a random normal)
+    area2 = np.linalg.norm(np.cross(P[F[:, 1]] - P[F[:, 0]], P[F[:, 2]] - P[F[:, 0]]), axis=1)
+    return P, N, F[area2 > 1e-9 * area2.max()]
 
 
 def _unit_sphere():
@@ -136,8 +166,7 @@ def _unit_sphere():
         phi, theta = 2 * np.pi * u, np.pi * v
         n = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1)
         return n, n
-    P, N, F = _grid(SPHERE_SEGMENTS, SPHERE_RINGS, f)
-    return P, N, F[:, [0, 2, 1]]     # outward winding
+    return _grid(SPHERE_SEGMENTS, SPHERE_RINGS, f)
 
 
 def _unit_disk():
