@@ -119,11 +119,11 @@ def _oriented_like(shape, tri, N):
     ``to_world`` and each shape's own parametrisation decide). Mitsuba's normal is read with a ray
     from one edge length off each facet's centroid back along its face normal (farther than the
     facet's sagitta, so it meets the surface next to the facet from either side)."""
-    c = tri.mean(axis=1)
-    fn = _normalize(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
+    facets = Triangles(tri, N, np.zeros(len(tri)))
+    fn = facets.face_normals
     h = np.linalg.norm(tri[:, 1] - tri[:, 0], axis=1) + np.linalg.norm(tri[:, 2] - tri[:, 0], axis=1)
     vec = lambda a: mi.Vector3f(*(to_device(mi.Float, a[:, k]) for k in range(3)))
-    ray = mi.Ray3f(mi.Point3f(vec(c + h[:, None] * fn)), vec(-fn), to_device(mi.Float, 2.0 * h))
+    ray = mi.Ray3f(mi.Point3f(vec(facets.centroids + h[:, None] * fn)), vec(-fn), to_device(mi.Float, 2.0 * h))
     si = shape.ray_intersect(ray)
     m = np.asarray(si.n.numpy(), np.float64).reshape(3, -1).T
     hit = np.asarray(si.is_valid().numpy(), bool)

@@ -12,15 +12,15 @@ ROTATE = mi.ScalarTransform4f().translate([0.3, -0.2, 0.5]).rotate([0.6, 0.8, 0.
 
 def _expected_normals(kind, centroids):
     """Outward (unflipped) normals of the analytic shapes below at points near their surface."""
-    local = (np.array(ROTATE.inverse().matrix, np.float64)[:3, :3] @ centroids.T).T \
-        + np.array(ROTATE.inverse().matrix, np.float64)[:3, 3]
+    to_local = np.array(ROTATE.inverse().matrix, np.float64)
+    local = centroids @ to_local[:3, :3].T + to_local[:3, 3]
     if kind == 'sphere':
         n = local
     elif kind == 'disk':
         n = np.tile([0.0, 0.0, 1.0], (len(local), 1))
     else:                                   # cylinder around the local z axis
         n = local * [1.0, 1.0, 0.0]
-    n = (np.array(ROTATE.matrix, np.float64)[:3, :3] @ n.T).T
+    n = n @ np.array(ROTATE.matrix, np.float64)[:3, :3].T
     return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
