@@ -9,7 +9,8 @@ lobes of sgreflect's reflector triangles (the ``glossy_diffuse`` term), evaluate
    with the exact light direction at every point;
 3. the same with the light direction and shading normal of each triangle's centroid (the
    model's "constant incidence", ALGORITHM.md §3.2);
-4. the same with the model's SG radiance of each triangle (the GGX/Beckmann SG fit, warped),
+4. the same with the model's SG radiance of each triangle (the GGX/Beckmann SG fit, warped and
+   stretched, ``sg.WarpStretch``),
    and then with its smooth factors (the reflector's outgoing factor, the receiver's BSDF and
    cosine) taken in one direction per triangle: the model's omega* (``one_bounce._peak_direction``),
    or the SG-weighted mean direction over the triangle;
@@ -55,9 +56,9 @@ def monte_carlo(scene, ray, samples):
 
 
 def reflector_points(data, k):
-    from mitsuba_sgreflect import geometry
     """Quadrature points on every triangle with a glossy lobe: (points (M, 3), triangle (M,),
     area weight (M,), face normals (N, 3), vertices (N, 3, 3))."""
+    from mitsuba_sgreflect import geometry
     b = data.buffers
     V = np.stack([np.asarray(b[f'v{j}'].numpy()).reshape(-1, 3) for j in range(3)], axis=1)
     S = dr.width(b['slot_side'])
@@ -82,7 +83,7 @@ def main():
     args = ap.parse_args()
     mi.set_variant("llvm_ad_rgb")
     import mitsuba_sgreflect  # noqa: F401  (registers 'sgreflect')
-    from mitsuba_sgreflect import one_bounce, reflected_light, scene_data
+    from mitsuba_sgreflect import one_bounce, reflected_light, scene_data, sg
 
     scene = mi.load_file(args.scene, resx=args.res, resy=args.res)
     if not all(mi.has_flag(e.flags(), mi.EmitterFlags.DeltaPosition) for e in scene.emitters()):
@@ -137,6 +138,7 @@ def main():
     b = data.buffers
     axis = np.asarray(b['lobe_axis'].numpy()).reshape(-1, S, 3)[:len(V)]
     lam = np.asarray(b['lobe_sharpness'].numpy()).reshape(-1, S)[:len(V)]
+    stretch_s = np.asarray(b['lobe_stretch'].numpy()).reshape(-1, S)[:len(V)]
     side = np.asarray(b['slot_side'].numpy())
     N = len(V)
     alpha = dr.gather(mi.Float, b['reflector_alpha'], mi.UInt32(np.arange(N)))
@@ -146,6 +148,16 @@ def main():
         mi.Float(-side[s] * np.einsum('ij,ij->i', n_s[t], d)), dr.gather(mi.Float, alpha, mi.UInt32(t)),
         dr.gather(mi.Bool, ggx, mi.UInt32(t))).numpy())
 
+    def stretch(s, t):
+        """The sg.WarpStretch of slot s's lobes of triangles t, as seen from the receiver."""
+        return sg.WarpStretch.of(_vec(-axis[t, s]), _vec(n_s[t]), mi.Float(stretch_s[t, s].astype(np.float32)))
+
+    def lobe(s, t, d):
+        """The model's (stretched, unit-amplitude) lobe of slot s of triangles t toward directions d."""
+        pre = np.asarray(stretch(s, t).pre(_vec(d)).numpy(), np.float64).reshape(3, -1).T
+        length = np.maximum(np.linalg.norm(pre, axis=1), 1e-30)
+        return np.exp(lam[t, s] * (np.einsum('ij,ij->i', pre, -axis[t, s]) / length - 1)) / length ** 3
+
     # the model's SG radiance: with its smooth factors at every point, and in one direction per
     # triangle (omega*, as the model takes them, and the SG-weighted mean direction over the triangle)
     p_x = dr.gather(mi.Point3f, si.p, dr.zeros(mi.UInt32, N))
@@ -153,13 +165,16 @@ def main():
     model_sg, one_dir = np.zeros(3), {"omega*": np.zeros(3), "mean": np.zeros(3)}
     for s in range(S):
         live = (amp[tri, s].max(axis=1) > 0) & (lam[tri, s] < 1e30)
-        g = np.exp(np.where(live, lam[tri, s] * (np.einsum('ij,ij->i', w, -axis[tri, s]) - 1), -np.inf))
+        g = np.where(live, lobe(s, tri, w), 0.0)
         model_sg += np.einsum('ij,i,ij,i->j', amp[tri, s], g * outgoing(s, w, tri), f_x, dw)
         mass = np.zeros((N, 3))
         np.add.at(mass, tri, amp[tri, s] * (g * dw)[:, None])
         mean = np.zeros((N, 3))
         np.add.at(mean, tri, w * (g * dw)[:, None])
-        peak = one_bounce._peak_direction(view, _vec(-axis[:, s]), mi.Float(lam[:, s].astype(np.float32)))
+        st = stretch(s, np.arange(N))
+        peak = st.post(one_bounce._peak_direction(one_bounce._mapped(view, st), _vec(-axis[:, s]),
+                                                  mi.Float(lam[:, s].astype(np.float32))))
+        peak = dr.normalize(peak)
         for name, d in (("omega*", np.asarray(peak.numpy()).reshape(3, -1).T),
                         ("mean", mean / np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-30))):
             one_dir[name] += np.einsum('ij,i,ij->j', mass, outgoing(s, d, np.arange(N)), receiver_f(d))

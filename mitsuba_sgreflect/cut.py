@@ -11,7 +11,8 @@ directions toward its bounding box (axis a_b, half-angle beta_b):
 - the **bound** [lo, hi] holds every member's value: the solid angle between
   A max(0, cos(angle(n_N, -a_b) + cone_N + beta_b)) / d_max^2 and A / d_min^2, the lobes between their
   values at the nearest and farthest angle the members' axes (within their cone) make with the
-  direction cone, at the sharpness range's ends, the reflectors' outgoing factor G1(n.r)/(n.r)
+  direction cone, at the sharpness range's ends (which hold the warped lobes' stretch,
+  ``tree.node_lobes``), the reflectors' outgoing factor G1(n.r)/(n.r)
   between its values at the ends of the range of n.r over the normal cone (``_NodeView.outgoing``),
   and the radiance between the members' min and max.
   The receiver's smooth factors are taken at the node (as in the paper; visibility is ignored).
@@ -222,10 +223,13 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
     est, lo_sum, hi_sum = mi.Color3f(0.0), mi.Color3f(0.0), mi.Color3f(0.0)
     diffuse_w = rec.diffuse_factor(V.r)
     H, H_hi = rec.glossy_factor(V.r), rec.glossy_factor(V.w_hi)
-    # the receiver's glossy lobes over the direction cone
+    # the receiver's glossy lobes over the direction cone, stretched (``tree.node_lobes``) or, in
+    # the glossy -> glossy product, isotropic with their amplitudes times rec.lobe_iso
     delta_x = _angle(V.a_b, rec.lobe_axis)
-    gx_hi = [_sg_at(lam, delta_x - V.beta_b) for lam in rec.lobe_sharpness]
-    gx_lo = [_sg_at(lam, delta_x + V.beta_b) for lam in rec.lobe_sharpness]
+    k = rec.lobe_stretch.s
+    gx_hi = [_sg_at(lam * k * k, delta_x - V.beta_b) / (k * k * k) for lam in rec.lobe_sharpness]
+    gx_lo = [_sg_at(lam / (k * k), delta_x + V.beta_b) * (k * k * k) for lam in rec.lobe_sharpness]
+    iso_hi, iso_lo = dr.maximum(rec.lobe_iso, 1.0), dr.minimum(rec.lobe_iso, 1.0)
 
     def add(estimate, lo, hi, on):
         nonlocal est, lo_sum, hi_sum
@@ -287,8 +291,9 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
             if fx['glossy_glossy']:
                 for lam_x, mu, hi_k, lo_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_hi, gx_lo):
                     p, lam_p, log_mu = sg.sg_product(axis, lam, rec.lobe_axis, lam_x)
-                    term(A * H * mu * dr.exp(log_mu) * _mask_integral(V, p, lam_p),
-                         A_lo * H * mu * lo_k * gr_lo * omega_lo, A_hi * H_hi * mu * hi_k * gr_hi * omega_hi,
+                    term(A * H * mu * rec.lobe_iso * dr.exp(log_mu) * _mask_integral(V, p, lam_p),
+                         A_lo * H * mu * iso_lo * lo_k * gr_lo * omega_lo,
+                         A_hi * H_hi * mu * iso_hi * hi_k * gr_hi * omega_hi,
                          on & dr.any(rec.specular > 0) & (mu > 0))
             return s + 1, est + sums[0], lo_sum + sums[1], hi_sum + sums[2]
         _, est, lo_sum, hi_sum = dr.while_loop((mi.UInt32(0), est, lo_sum, hi_sum),

@@ -3,7 +3,8 @@
 The warped SG lobes of an NDF (``sg.ndf_lobes`` + ``sg.warp_ndf_lobe``) with their smooth factors
 pulled out do not reflect the same energy as the microfacet BRDF they stand for: the fit is not
 normalised exactly and the warp distorts the lobes at oblique angles. This module tabulates, per
-distribution, roughness alpha and cosine of the fixed direction f, the ratio
+warp (isotropic, or stretched by ``sg.warp_stretch``), distribution, roughness alpha and cosine of
+the fixed direction f, the ratio
 
     c = integral of D(h) G(f, v) dv over the hemisphere (Mitsuba's microfacet D and Smith G)
         / integral of the SG model of D(h) times G1(n.f) G1(n.v) over the same,
@@ -26,7 +27,7 @@ from . import sg
 from .device_arrays import to_device
 
 ALPHA_MIN, ALPHA_MAX, N_ALPHA = 0.005, 1.0, 24
-COS_MIN, N_COS = 0.02, 16
+COS_MIN, N_COS = sg.STRETCH_MIN_COS, 16
 #: Bounds of the correction: near grazing both energies are tiny and their ratio is not to be trusted.
 C_MIN, C_MAX = 0.67, 1.5
 
@@ -52,23 +53,24 @@ def _lobe_frame_quadrature(sharpness, n_theta=32, n_phi=48):
     return d.reshape(len(t0), -1, 3), wts.reshape(len(t0), -1)
 
 
-def _ratios(alpha, cos_fixed, ggx):
+def _ratios(alpha, cos_fixed, ggx, stretched):
     """c for arrays of (alpha, cos) pairs: exact microfacet energy over the SG model's energy.
 
     The fixed direction is f = (sin, 0, cos); the lobe's axis is its mirror direction; the
-    integration runs over the other direction v.
+    integration runs over the other direction v. stretched: the lobes are ``sg.warp_stretch``'s
+    (the frame's x axis lies in the plane of incidence, its y axis across it).
     """
     name = 'ggx' if ggx else 'beckmann'
     lam_d, mu_d = sg.ndf_lobes(alpha, np.full(len(alpha), ggx))          # (E, NDF_LOBES) each
     s = np.sqrt(1 - cos_fixed ** 2)
     lam_w = lam_d / (4 * cos_fixed[:, None])
-    local, wts = _lobe_frame_quadrature(lam_w.max(axis=1))         # (E, Q, 3), (E, Q)
+    k = np.sqrt(cos_fixed)[:, None] if stretched else np.ones((len(alpha), 1))
+    local, wts = _lobe_frame_quadrature(lam_w.max(axis=1) * k[:, 0] ** 2)   # (E, Q, 3), (E, Q)
     E, Q = wts.shape
     # rotate the lobe frame (+z) onto the axis (-s, 0, cos): x' = (cos, 0, s), y' = y
     v = np.stack([local[..., 0] * cos_fixed[:, None] - local[..., 2] * s[:, None], local[..., 1],
                   local[..., 0] * s[:, None] + local[..., 2] * cos_fixed[:, None]], -1)
     f = np.broadcast_to(np.stack([s, 0 * s, cos_fixed], -1)[:, None, :], v.shape)
-    axis = np.stack([-s, 0 * s, cos_fixed], -1)[:, None, :]
     h = f + v
     h /= np.maximum(np.linalg.norm(h, axis=-1, keepdims=True), 1e-12)
     f32 = lambda x: mi.Vector3f(*x.reshape(-1, 3).T.astype(np.float32))
@@ -78,8 +80,11 @@ def _ratios(alpha, cos_fixed, ggx):
     g1 = lambda c: np.asarray(sg.smith_g1(mi.Float(c.ravel().astype(np.float32)), mi.Float(a), name).numpy(),
                               np.float64).reshape(E, Q)
     cz, cf = v[..., 2], np.broadcast_to(cos_fixed[:, None], (E, Q))
-    half_d2 = 0.5 * np.sum((v - axis) ** 2, axis=-1)
-    lobe = sum(np.exp(-lam_w[:, k, None] * half_d2) * mu_d[:, k, None] for k in range(lam_w.shape[1]))
+    # the lobes' directions in their own (unstretched) frame and the Jacobian (1 when isotropic)
+    pre = np.stack([local[..., 0] * k, local[..., 1] / k, local[..., 2]], -1)
+    length = np.linalg.norm(pre, axis=-1)
+    jacobian, cos_axis = length ** -3, pre[..., 2] / length
+    lobe = sum(np.exp(lam_w[:, j, None] * (cos_axis - 1)) * mu_d[:, j, None] for j in range(lam_w.shape[1])) * jacobian
     approx = lobe * g1(cz) * g1(cf)
     above = cz > 1e-6
     num = np.sum(np.where(above, DG, 0) * wts, axis=1)
@@ -89,12 +94,14 @@ def _ratios(alpha, cos_fixed, ggx):
 
 @functools.lru_cache(maxsize=None)
 def table():
-    """(2 distributions (Beckmann, GGX), N_ALPHA, N_COS) float32 array of c, clamped to [C_MIN, C_MAX]."""
+    """(2 warps (isotropic, stretched), 2 distributions (Beckmann, GGX), N_ALPHA, N_COS) float32
+    array of c, clamped to [C_MIN, C_MAX]."""
     alphas, coss = _grids()
     A, C = (g.ravel() for g in np.meshgrid(alphas, coss, indexing='ij'))
-    out = np.ones((2, N_ALPHA, N_COS), np.float32)
-    for ggx in (0, 1):
-        out[ggx] = np.clip(_ratios(A, C, ggx), C_MIN, C_MAX).reshape(N_ALPHA, N_COS)
+    out = np.ones((2, 2, N_ALPHA, N_COS), np.float32)
+    for stretched in (0, 1):
+        for ggx in (0, 1):
+            out[stretched, ggx] = np.clip(_ratios(A, C, ggx, stretched), C_MIN, C_MAX).reshape(N_ALPHA, N_COS)
     return out
 
 
@@ -103,9 +110,9 @@ def device_table():
     return to_device(mi.Float, table())
 
 
-def correction(alpha, cos_theta, ggx):
+def correction(alpha, cos_theta, ggx, stretched):
     """Bilinear lookup of c on the device. alpha, cos_theta (of the fixed direction): mi.Float;
-    ggx: mi.Bool."""
+    ggx: mi.Bool; stretched: (Python bool) for lobes stretched by ``sg.warp_stretch``."""
     buf = device_table()
     la = (dr.log(dr.clip(alpha, ALPHA_MIN, ALPHA_MAX)) - math.log(ALPHA_MIN)) \
         / (math.log(ALPHA_MAX) - math.log(ALPHA_MIN)) * (N_ALPHA - 1)
@@ -113,6 +120,6 @@ def correction(alpha, cos_theta, ggx):
     a0 = dr.minimum(mi.UInt32(dr.floor(la)), N_ALPHA - 2)
     c0 = dr.minimum(mi.UInt32(dr.floor(lc)), N_COS - 2)
     fa, fc = la - mi.Float(a0), lc - mi.Float(c0)
-    base = dr.select(ggx, N_ALPHA * N_COS, 0)
+    base = dr.select(ggx, N_ALPHA * N_COS, 0) + (2 * N_ALPHA * N_COS if stretched else 0)
     at = lambda da, dc: dr.gather(mi.Float, buf, mi.UInt32(base) + (a0 + da) * N_COS + c0 + dc)
     return dr.lerp(dr.lerp(at(0, 0), at(0, 1), fc), dr.lerp(at(1, 0), at(1, 1), fc), fa)

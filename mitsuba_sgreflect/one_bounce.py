@@ -15,12 +15,15 @@ lobe, ``sg.ndf_lobes``; their terms are summed), the smooth factor
 H(w) = k_s mu_D c F(w.h) G1(n.w) G1(n.o) / (4 n.o) (c: ``lobe_energy``), the reflector's outgoing
 factor O(w) = G1(n_T.r)/(n_T.r) toward r = -w (``reflected_light.outgoing_factor``, n_T its shading
 normal at the centroid), and S_T the SG integral over Omega_T
-(``triangle.sg_triangle_integral``, Float64). ``triangle_radiance`` evaluates one triangle: its
+(``triangle.sg_triangle_integral``, Float64). In the two terms with one warped lobe (diffuse ->
+glossy, glossy -> diffuse) the lobe is stretched as the warp stretches it (``sg.WarpStretch``:
+broader in its plane of incidence, sharper across it) and S_T is taken over the mapped triangle;
+the product of two lobes (glossy -> glossy) stays isotropic, with its own energy correction. ``triangle_radiance`` evaluates one triangle: its
 diffuse terms, then a symbolic loop over its lobe slots (one per light, NDF lobe and side);
 ``indirect`` loops over the triangles outside any tree and hands the trees to ``cut``. The terms
 a scene lacks are not traced at all. Directions point away from the surface they belong to.
 """
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import functools
 import math
 import operator
@@ -40,7 +43,8 @@ class Receiver:
     """The receiver's material at each lane, as SG lobes and smooth factors (world space).
 
     lobe_sharpness, lobe_amplitude: one entry per NDF lobe (``sg.ndf_lobes``, ``sg.NDF_LOBES``),
-    all around lobe_axis; an amplitude of 0 marks an unused lobe."""
+    all around lobe_axis, stretched by lobe_stretch; an amplitude of 0 marks an unused lobe.
+    lobe_iso: the amplitudes' factor where the lobes are used isotropic (c_iso / c)."""
     p: mi.Point3f
     n: mi.Vector3f
     o: mi.Vector3f
@@ -55,6 +59,8 @@ class Receiver:
     lobe_axis: mi.Vector3f
     lobe_sharpness: list
     lobe_amplitude: list
+    lobe_stretch: sg.WarpStretch
+    lobe_iso: mi.Float
 
     def smith_g1(self, cos_theta):
         return dr.select(self.ggx, sg.smith_g1(cos_theta, self.alpha, 'ggx'),
@@ -90,13 +96,15 @@ def receiver(si, buffers, active):
     alpha = dr.maximum(g1('alpha'), 1e-4)
     ggx = g1('ggx') > 0
     ndf = lambda name, k: dr.gather(mi.Float, buffers['mat_ndf_' + name], key * sg.NDF_LOBES + k, active)
-    correction = lobe_energy.correction(alpha, cos_o, ggx)
+    correction = lobe_energy.correction(alpha, cos_o, ggx, True)
     axis = sg.reflect(o, n)                       # the warped lobes share their axis
     lams = [sg.warp_ndf_lobe(o, n, ndf('sharpness', k))[1] for k in range(sg.NDF_LOBES)]
     mus = [ndf('amplitude', k) * correction for k in range(sg.NDF_LOBES)]
     return Receiver(p=si.p, n=n, o=o, cos_o=cos_o, diffuse=g3('diffuse'), specular=g3('specular'),
                     alpha=alpha, ggx=ggx, eta=g3('eta'), k=g3('k'), diffuse_eta=g1('diffuse_eta'),
-                    lobe_axis=axis, lobe_sharpness=lams, lobe_amplitude=mus), \
+                    lobe_axis=axis, lobe_sharpness=lams, lobe_amplitude=mus,
+                    lobe_stretch=sg.WarpStretch.of(axis, n, dr.sqrt(dr.clip(cos_o, sg.STRETCH_MIN_COS, 1.0))),
+                    lobe_iso=lobe_energy.correction(alpha, cos_o, ggx, False) / correction), \
         active & (cos_o > 0)
 
 
@@ -180,9 +188,26 @@ def _peak_direction(T, axis, sharpness):
     return dr.normalize(T.w * dr.cos(step) + turn * dr.sin(step))
 
 
-def _lobe_over_triangle(T, axis, sharpness, pieces, active):
+def _mapped(T, stretch):
+    """Triangle T as a stretched lobe sees it: its vertices mapped by M^-1 (``sg.WarpStretch``),
+    its centroid direction and angular radius (to the farthest vertex) taken anew."""
+    a = [stretch.pre(ak) for ak in T.a]
+    w = dr.normalize(stretch.pre(T.w))
+    unit = lambda v: mi.Vector3f(v) * dr.rsqrt(dr.maximum(mi.Float(dr.squared_norm(v)), 1e-30))
+    cos_radius = dr.minimum(dr.minimum(dr.dot(w, unit(a[0])), dr.dot(w, unit(a[1]))), dr.dot(w, unit(a[2])))
+    return replace(T, a=a, w=w, cos_radius=cos_radius)
+
+
+def _may_reach_stretched(T, axis, sharpness, stretch, log_amplitude=0.0):
+    """``_may_reach`` for a stretched lobe: at an angle theta from its axis it is at most
+    s^-3 G(theta; lambda s^2) (``tree.node_lobes``)."""
+    return _may_reach(T, axis, sharpness * stretch.s * stretch.s, log_amplitude - 3.0 * dr.log(stretch.s))
+
+
+def _lobe_over_triangle(T, axis, sharpness, pieces, active, stretch=None):
     """(S_T, omega) of one lobe over triangle T: the SG integral (Float) and the direction in which
-    the term's smooth factors are taken.
+    the term's smooth factors are taken. For a stretched lobe T is ``_mapped`` by its stretch, and
+    the integral and direction are computed for the isotropic lobe there; omega is mapped back.
 
     omega is ``_peak_direction``'s omega*, except over triangles seen wider than
     MEAN_DIRECTION_RADIUS, where the smooth factors vary too much across the triangle for a
@@ -217,7 +242,8 @@ def _lobe_over_triangle(T, axis, sharpness, pieces, active):
                             labels=('k', 'S', 'm'), label='sgreflect_lobe_over_triangle')
     mean = mi.Vector3f(m)
     wide = active & (S > 0) & wide_view & (dr.squared_norm(mean) > 0)
-    return S, dr.select(wide, dr.normalize(mean), _peak_direction(T, mi.Vector3f(axis), mi.Float(sharpness)))
+    omega = dr.select(wide, dr.normalize(mean), _peak_direction(T, mi.Vector3f(axis), mi.Float(sharpness)))
+    return S, omega if stretch is None else dr.normalize(stretch.post(omega))
 
 
 def _sg_integral(T, axis, sharpness, pieces, active):
@@ -251,16 +277,17 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
         Ld *= transmission(dr.abs(dr.dot(T.normal, T.w)), dr.gather(mi.Float, b['tri_diffuse_eta'], t, on))
         lit = dr.any(Ld > 0)
         dd = has_diffuse & lit if fx['diffuse_diffuse'] else mi.Bool(False)
-        dg = [has_glossy & lit & (mu > 0) & _may_reach(T, rec.lobe_axis, lam) if fx['diffuse_glossy']
-              else mi.Bool(False) for lam, mu in zip(rec.lobe_sharpness, rec.lobe_amplitude)]
+        dg = [has_glossy & lit & (mu > 0) & _may_reach_stretched(T, rec.lobe_axis, lam, rec.lobe_stretch)
+              if fx['diffuse_glossy'] else mi.Bool(False) for lam, mu in zip(rec.lobe_sharpness, rec.lobe_amplitude)]
         seen = visibility_for(seen, functools.reduce(operator.or_, dg, dd))
         term = mi.Color3f(0.0)
         if fx['diffuse_diffuse']:
             gamma = mi.Vector3f(triangle.vector_irradiance(*T.a))
             term += dr.select(dd, rec.diffuse_factor(T.w) * dr.maximum(dr.dot(rec.n, gamma), 0.0), 0.0)
         if fx['diffuse_glossy']:
+            T_x = _mapped(T, rec.lobe_stretch)
             for lam, mu, on_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, dg):
-                S, w = _lobe_over_triangle(T, rec.lobe_axis, lam, pieces, on_k & (seen > 0))
+                S, w = _lobe_over_triangle(T_x, rec.lobe_axis, lam, pieces, on_k & (seen > 0), rec.lobe_stretch)
                 term += rec.glossy_factor(w) * (mu * S)
         L += Ld * term * dr.maximum(seen, 0.0)
 
@@ -277,7 +304,10 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
             toward = lambda w: outgoing_factor(-side * dr.dot(n_s, w), alpha, ggx)   # w: receiver -> reflector
             axis = -dr.gather(mi.Vector3f, b['lobe_axis'], j, lit)        # as seen from the receiver
             lam = dr.gather(mi.Float, b['lobe_sharpness'], j, lit)
-            gd = lit & has_diffuse & _may_reach(T, axis, lam) if fx['glossy_diffuse'] else mi.Bool(False)
+            iso = dr.gather(mi.Float, b['lobe_iso'], j, lit)
+            stretch = sg.WarpStretch.of(axis, n_s, dr.gather(mi.Float, b['lobe_stretch'], j, lit))
+            gd = lit & has_diffuse & _may_reach_stretched(T, axis, lam, stretch) if fx['glossy_diffuse'] \
+                else mi.Bool(False)
             gg = [mi.Bool(False)] * sg.NDF_LOBES
             if fx['glossy_glossy']:
                 for k, (lam_x, mu) in enumerate(zip(rec.lobe_sharpness, rec.lobe_amplitude)):
@@ -286,7 +316,7 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
             seen = visibility_for(seen, functools.reduce(operator.or_, gg, gd))
             term = mi.Color3f(0.0)
             if fx['glossy_diffuse']:
-                S, w = _lobe_over_triangle(T, axis, lam, pieces, gd & (seen > 0))
+                S, w = _lobe_over_triangle(_mapped(T, stretch), axis, lam, pieces, gd & (seen > 0), stretch)
                 term += rec.diffuse_factor(w) * (dr.maximum(dr.dot(rec.n, w), 0.0) * toward(w) * S)
             if fx['glossy_glossy']:
                 for lam_x, mu, on_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gg):
@@ -295,7 +325,7 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
                     p, lam_p, log_mu = sg.sg_product(mi.Vector3d(axis), mi.Float64(lam),
                                                      mi.Vector3d(rec.lobe_axis), mi.Float64(lam_x))
                     S, w = _lobe_over_triangle(T, p, lam_p, pieces, on_k & (seen > 0))
-                    term += rec.glossy_factor(w) * (mu * toward(w) * S * mi.Float(dr.exp(log_mu)))
+                    term += rec.glossy_factor(w) * (mu * rec.lobe_iso * iso * toward(w) * S * mi.Float(dr.exp(log_mu)))
             return s + 1, seen, acc + A * term * dr.maximum(seen, 0.0)
         _, _, L = dr.while_loop((mi.UInt32(0), seen, L), lambda s, seen, acc: on & (s < data.n_slots), body,
                                 labels=('s', 'seen', 'L'), label='sgreflect_lobe_slots')

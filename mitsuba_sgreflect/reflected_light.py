@@ -10,7 +10,11 @@ shading normal at the centroid (flipped for two-sided materials lit from behind)
   lambda_w = lambda_D / (4 n.i), lambda_r = lambda_l lambda_w / (lambda_l + lambda_w) for an SG light
   of sharpness lambda_l (point lights: lambda_r = lambda_w), and
   A = E_k lambda_l/(lambda_l + lambda_w) k_s mu_D F(n.i) G1(n.i) / 4 c, with c the energy
-  correction of ``lobe_energy``.
+  correction of ``lobe_energy`` for the stretched lobe (``sg.WarpStretch``: lambda_w s^2 in the
+  plane of incidence, lambda_w / s^2 across it; each convolved with an SG light's lambda_l,
+  which gives s^4 = lambda_t / lambda_b of the convolved pair: s = sqrt(n.i) for a point light).
+  Each lobe also keeps c_iso / c, for where it is used isotropic (the glossy -> glossy product
+  and the tree's nodes).
 
 The factor G1(n.r)/(n.r) (``outgoing_factor``) is applied at render time, toward each receiver:
 taking it at the lobe's centre (n.r = n.i) instead made a caustic 12 % too dark, as a receiver
@@ -44,6 +48,8 @@ class ReflectedLight:
     lobe_axis: np.ndarray        # (M, 3) unit, away from the reflector
     lobe_sharpness: np.ndarray   # (M,)
     lobe_amplitude: np.ndarray   # (M, 3) radiance at the lobe's peak
+    lobe_stretch: np.ndarray     # (M,) s of the lobe's sg.WarpStretch
+    lobe_iso: np.ndarray         # (M,) c_iso / c: the amplitude factor of the isotropic lobe
 
 
 def _f(x):
@@ -98,17 +104,19 @@ def reflected_light(face_normals, shading_normals, tri_material, incident, table
     g = table['specular'][m].max(axis=1) > 0
     t, m, i, n, cos_i, sign, E, inv_l, light = (a[g] for a in (t, m, i, n, cos_i, sign, E, inv_l, light))
     rows = [_glossy_lobes(i, n, cos_i, E, inv_l, table, m, k) for k in range(table['ndf_sharpness'].shape[1])]
-    amp, axis, lam = (np.concatenate([r[f] for r in rows]) for f in range(3))
+    amp, axis, lam, stretch, iso = (np.concatenate([r[f] for r in rows]) for f in range(5))
     ndf = np.repeat(np.arange(len(rows)), len(t))
     t, sign, light = np.tile(t, len(rows)), np.tile(sign, len(rows)), np.tile(light, len(rows))
     keep = (amp.max(axis=1) > 0) & np.isfinite(amp).all(axis=1) & np.isfinite(lam)
-    return ReflectedLight(diffuse, t[keep], light[keep], ndf[keep], sign[keep], axis[keep], lam[keep], amp[keep])
+    return ReflectedLight(diffuse, t[keep], light[keep], ndf[keep], sign[keep], axis[keep], lam[keep], amp[keep],
+                          stretch[keep], iso[keep])
 
 
 def _glossy_lobes(i, n, cos_i, E, inv_l, table, m, k):
-    """Amplitude (M, 3), axis (M, 3) and sharpness (M,) of the reflection of NDF lobe k."""
+    """Amplitude (M, 3), axis (M, 3), sharpness (M,), stretch (M,) and c_iso / c (M,) of the
+    reflection of NDF lobe k."""
     if not len(m):
-        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0), np.zeros(0)
     alpha = _f(table['alpha'][m])
     ggx = mi.Bool(table['ggx'][m] > 0)
     c = _f(np.maximum(cos_i, COS_EPS))
@@ -119,9 +127,15 @@ def _glossy_lobes(i, n, cos_i, E, inv_l, table, m, k):
     lam_w = lam_d / (4.0 * c)
     ratio = lam_w * _f(inv_l)                      # lambda_w / lambda_l (0 for point lights)
     lam_r = lam_w / (1.0 + ratio)
-    scale = mu_d * G1 / 4.0 / (1.0 + ratio) * lobe_energy.correction(alpha, c, ggx)
+    c_stretched = lobe_energy.correction(alpha, c, ggx, True)
+    scale = mu_d * G1 / 4.0 / (1.0 + ratio) * c_stretched
+    # sharpness in and across the plane of incidence, each convolved with the light's
+    c_s = dr.clip(c, sg.STRETCH_MIN_COS, 1.0)
+    lam_t, lam_b = lam_w * c_s, lam_w / c_s
+    lam_t, lam_b = lam_t / (1.0 + lam_t * _f(inv_l)), lam_b / (1.0 + lam_b * _f(inv_l))
+    stretch = dr.sqrt(dr.sqrt(lam_t / dr.maximum(lam_b, 1e-30)))
     amp = _np(mi.Color3f(*E.T.astype(np.float32)) * mi.Color3f(*table['specular'][m].T.astype(np.float32))
               * F * scale)
     axis = 2.0 * cos_i[:, None] * n - i
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    return amp, axis, _np(lam_r)
+    return amp, axis, _np(lam_r), _np(stretch), _np(lobe_energy.correction(alpha, c, ggx, False) / c_stretched)

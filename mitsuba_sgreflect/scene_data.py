@@ -170,15 +170,17 @@ def prepare(scene, settings: Settings) -> SceneData:
     remap[order] = np.arange(len(order))
     S, N = len(slot_keys), len(order)
     amplitude, axis, sharpness = np.zeros((N, S, 3)), np.zeros((N, S, 3)), np.zeros((N, S))
+    stretch, iso = np.ones((N, S)), np.ones((N, S))
     rows = (remap[refl.lobe_triangle], lobe_slot.ravel())
     amplitude[rows], axis[rows], sharpness[rows] = refl.lobe_amplitude, refl.lobe_axis, refl.lobe_sharpness
+    stretch[rows], iso[rows] = refl.lobe_stretch, refl.lobe_iso
 
     timer = time.perf_counter()
     diag = _scene_diagonal(scene)
     tree = reflector_tree.build(tris.vertices[order], np.where(in_tree[order], tri_group[order], -1 - np.arange(N)),
                                 settings.tree_threshold, TREE_NORMAL_SCALE * diag, sn[order])
     radiance = reflector_tree.node_radiance(tree, refl.diffuse[order])
-    lobes = reflector_tree.node_lobes(tree, amplitude, axis, sharpness)
+    lobes = reflector_tree.node_lobes(tree, amplitude, axis, sharpness, stretch, iso)
     build_s = time.perf_counter() - timer
 
     timer = time.perf_counter()
@@ -200,6 +202,7 @@ def prepare(scene, settings: Settings) -> SceneData:
     b['reflector_alpha'] = f32(table['alpha'][tri_mat[order]])
     b['reflector_ggx'] = f32(table['ggx'][tri_mat[order]])
     b['slot_side'] = f32(slot_keys[:, 2])
+    b['lobe_stretch'], b['lobe_iso'] = f32(stretch), f32(iso)      # per triangle and slot
     # per element (triangles, then inner nodes)
     for side, name in enumerate(('front', 'back')):
         for stat, values in zip(('', '_lo', '_hi'), radiance):

@@ -15,6 +15,7 @@ Microfacet ``distribution`` arguments take ``'beckmann'`` or ``'ggx'`` (a Python
 trace time) or a float array of 0/1 "is GGX" flags (e.g. the ``'ggx'`` column of
 ``materials.material_table``), which blends the two formulas per lane.
 """
+from dataclasses import dataclass
 import functools
 import itertools
 import math
@@ -114,6 +115,51 @@ def warp_ndf_lobe(direction, normal, ndf_sharpness):
     cos = dr.dot(direction, normal)
     axis = 2.0 * cos * normal - direction
     return axis, ndf_sharpness / (4.0 * dr.maximum(dr.abs(cos), WARP_MIN_COS))
+
+
+#: Smallest cosine of the fixed direction the stretch of a warped lobe follows (``WarpStretch``;
+#: the energy tables of ``lobe_energy`` start there too).
+STRETCH_MIN_COS = 0.02
+
+
+@dataclass
+class WarpStretch:
+    """The anisotropy of a warped NDF lobe (§2.7; Xu et al. 2013): reflecting the half vector about
+    the normal spreads it by 2 in the plane of incidence but by 2 cos across it, so the lobe of
+    sharpness lambda_w = lambda_d / (4 cos) is lambda_w s^2 along t (in that plane, across the
+    axis) and lambda_w / s^2 along b (across the plane), s = sqrt(cos). It is written as the
+    isotropic SG G(w'; p, lambda_w) of w' = M^-1 w / |M^-1 w|, times the Jacobian |M^-1 w|^-3,
+    with M^-1 = p p^T + s t t^T + b b^T / s (determinant 1): the same peak and the same integral
+    over the sphere, and, as a linear map keeps great circles, its integral over a spherical
+    triangle is the isotropic SG's over the triangle of the mapped vertices (as with linearly
+    transformed cosines). s = 1 (or t = b = 0) is the isotropic lobe.
+
+    t, b: unit (world space; 0 where the plane of incidence is undefined); s: Float in (0, 1]."""
+    t: object
+    b: object
+    s: object
+
+    @classmethod
+    def of(cls, axis, normal, s):
+        """The stretch s of a lobe around `axis` warped at a surface of `normal` (Vector3f,
+        Vector3f, Float; s = sqrt(cos) of the fixed direction, clipped to STRETCH_MIN_COS, for
+        the plain warp)."""
+        across = dr.cross(normal, axis)
+        length = dr.norm(across)
+        b = dr.select(length > 1e-6, across / dr.maximum(length, 1e-6), 0.0)
+        return cls(t=dr.cross(b, axis), b=b, s=dr.select(s > 0, s, 1.0))     # 0: no lobe
+
+    def pre(self, v):
+        """M^-1 v (the lobe's isotropic frame) for vectors v of the type of t and b."""
+        t, b = type(v)(self.t), type(v)(self.b)
+        s = type(v.x)(self.s)
+        return v + (s - 1.0) * dr.dot(v, t) * t + (1.0 / s - 1.0) * dr.dot(v, b) * b
+
+    def post(self, v):
+        """M v: a direction of the isotropic frame back in the lobe's."""
+        t, b = type(v)(self.t), type(v)(self.b)
+        s = type(v.x)(self.s)
+        return v + (1.0 / s - 1.0) * dr.dot(v, t) * t + (s - 1.0) * dr.dot(v, b) * b
 
 
 #: SG lobes per NDF. GGX uses all of them: the second and third fit its long tail; Beckmann one.

@@ -288,12 +288,15 @@ def sharpness_from_mean_cosine(r):
     return r * (3 - r * r) / (1 - r * r)
 
 
-def node_lobes(tree, amplitude, axis, sharpness):
+def node_lobes(tree, amplitude, axis, sharpness, stretch, iso):
     """Merge per-triangle lobes (N, S, 3), (N, S, 3), (N, S) into every element.
 
     The merged lobe keeps the members' total energy (area x amplitude x sphere integral, per
     channel); its axis and sharpness come from the energy-weighted mean resultant vector of
-    the members' normalised lobes, so that a node whose members point apart gets a broader lobe."""
+    the members' normalised lobes, so that a node whose members point apart gets a broader lobe.
+    The ranges hold the members' lobes as the leaves evaluate them: stretched (``sg.WarpStretch``,
+    stretch (N, S)), which at an angle theta from the axis lies between s^3 G(theta; lambda / s^2)
+    and s^-3 G(theta; lambda s^2), and isotropic with the amplitude times iso (N, S)."""
     N, E, S = tree.n_triangles, len(tree.area), amplitude.shape[1]
     present = amplitude.max(axis=2) > 0
     energy = np.zeros((E, S, 3))
@@ -306,9 +309,14 @@ def node_lobes(tree, amplitude, axis, sharpness):
                     sharpness_lo=np.full((E, S), np.inf), sharpness_hi=np.zeros((E, S)), cone=np.zeros((E, S)))
     out.axis[:N] = axis
     out.sharpness[:N] = np.where(present, sharpness, 0.0)
-    out.amplitude[:N] = out.amplitude_lo[:N] = out.amplitude_hi[:N] = np.where(present[:, :, None], amplitude, 0.0)
-    out.sharpness_lo[:N] = np.where(present, sharpness, np.inf)
-    out.sharpness_hi[:N] = np.where(present, sharpness, 0.0)
+    out.amplitude[:N] = np.where(present[:, :, None], amplitude, 0.0)
+    s3 = (stretch ** 3)[:, :, None]
+    out.amplitude_lo[:N] = out.amplitude[:N] * np.minimum(1.0, iso)[:, :, None] * s3
+    out.amplitude_hi[:N] = out.amplitude[:N] * np.maximum(1.0, iso)[:, :, None] / s3
+    out.sharpness_lo[:N] = np.where(present, sharpness * stretch ** 2, np.inf)
+    out.sharpness_hi[:N] = np.where(present, sharpness / stretch ** 2, 0.0)
+    sharpest = np.zeros((E, S))             # the members' sharpness, unstretched: the merged lobe's cap
+    sharpest[:N] = out.sharpness[:N]
     for e, ch in tree.levels():
         energy[e] = energy[ch].sum(axis=1)
         weight[e] = weight[ch].sum(axis=1)
@@ -317,6 +325,7 @@ def node_lobes(tree, amplitude, axis, sharpness):
         out.amplitude_hi[e] = out.amplitude_hi[ch].max(axis=1)
         out.sharpness_lo[e] = out.sharpness_lo[ch].min(axis=1)
         out.sharpness_hi[e] = out.sharpness_hi[ch].max(axis=1)
+        sharpest[e] = sharpest[ch].max(axis=1)
         length = np.linalg.norm(resultant[e], axis=2)
         ax = resultant[e] / np.maximum(length, 1e-300)[:, :, None]
         out.axis[e] = ax
@@ -327,7 +336,7 @@ def node_lobes(tree, amplitude, axis, sharpness):
             cone[:, s] = merge_cones(ax[:, s], out.axis[ch][:, :, s], child_cone[:, :, s])
         out.cone[e] = np.where(weight[e] > 0, np.maximum(cone, 0.0), 0.0)
         lam = sharpness_from_mean_cosine(length / np.maximum(weight[e], 1e-300))
-        lam = np.minimum(lam, out.sharpness_hi[e])
+        lam = np.minimum(lam, sharpest[e])
         out.sharpness[e] = np.where(weight[e] > 0, lam, 0.0)
         out.amplitude[e] = np.where(weight[e][:, :, None] > 0, energy[e] / (tree.area[e][:, None, None]
                                     * sphere_integral(np.maximum(lam, 1e-8))[:, :, None]), 0.0)

@@ -16,6 +16,11 @@ Scenes:
                                            caustic from the band (both visibility terms matter).
   cornell_glossy                           a Cornell box with a tilted rough-silver panel that
                                            throws a glossy light patch onto the green wall.
+  rough_metal_floor                        a rough aluminium floor (GGX 0.5) seen low, a grey
+                                           wall and an orange disk on it, a low sun: the floor
+                                           mirrors the wall and the disk broadly and throws the
+                                           sun's glancing reflection onto them (the warped
+                                           lobes' anisotropy).
 """
 from pathlib import Path
 
@@ -210,6 +215,50 @@ def cornell_glossy():
     return xml
 
 
+def rough_metal_floor():
+    xml = HEADER.format(fov=45, origin="0, 1.2, 3", target="0, 0, 0")
+    xml += """
+    <shape type="rectangle" id="floor">
+        <transform name="to_world">
+            <scale value="3"/>
+            <rotate x="1" angle="-90"/>
+        </transform>
+        <bsdf type="roughconductor">
+            <string name="material" value="Al"/>
+            <string name="distribution" value="ggx"/>
+            <float name="alpha" value="0.5"/>
+        </bsdf>
+    </shape>
+
+    <shape type="rectangle" id="wall">
+        <transform name="to_world">
+            <scale x="1.5" y="1"/>
+            <translate y="1" z="-1.2"/>
+        </transform>
+        <bsdf type="diffuse">
+            <rgb name="reflectance" value="0.7, 0.7, 0.7"/>
+        </bsdf>
+    </shape>
+
+    <shape type="disk" id="disk">
+        <transform name="to_world">
+            <scale value="0.3"/>
+            <translate x="0.6" y="0.3" z="0.2"/>
+        </transform>
+        <bsdf type="diffuse">
+            <rgb name="reflectance" value="0.8, 0.4, 0.1"/>
+        </bsdf>
+    </shape>
+
+    <emitter type="directional">
+        <vector name="direction" x="0" y="-0.3" z="-1"/>
+        <rgb name="irradiance" value="1, 1, 1"/>
+    </emitter>
+</scene>
+"""
+    return xml
+
+
 def main():
     write_ply(HERE / "triangle.ply", [[-0.6, 0, 0], [0.6, 0, 0], [0, 1, 0]], [[0, 1, 2]])
     write_ply(HERE / "half_ring.ply", *half_ring())
@@ -217,6 +266,7 @@ def main():
     scenes["glossy_ring.xml"] = glossy_ring()
     scenes["glossy_ring_blocked.xml"] = glossy_ring(post=True)
     scenes["cornell_glossy.xml"] = cornell_glossy()
+    scenes["rough_metal_floor.xml"] = rough_metal_floor()
     for name, xml in scenes.items():
         (HERE / name).write_text(xml)
         print("wrote", HERE / name)

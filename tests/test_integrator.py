@@ -73,6 +73,27 @@ def test_indirect_matches_path_tracer(case):
     assert l1 < 0.35
 
 
+def test_rough_metal_floor_seen_low_and_lit_at_grazing():
+    """A rough GGX floor (alpha 0.5) seen at ~65 degrees from its normal reflects a diffuse wall
+    (diffuse -> glossy), and lit at 73 degrees reflects a directional light onto it (glossy ->
+    diffuse): the warped lobes' anisotropy matters there (sg.WarpStretch). Measured: energy 1.30
+    and relative L1 0.30 with isotropic lobes."""
+    scene = mi.load_dict({
+        "type": "scene",
+        "sensor": sensor(24, origin=(0, 1.2, 3.0), target=(0, 0, 0)),
+        "floor": {"type": "rectangle", "bsdf": rough_conductor(0.5, "ggx", "Al"),
+                  "to_world": T().rotate([1, 0, 0], -90).scale([3, 3, 1])},
+        "wall": {"type": "rectangle", "bsdf": diffuse([0.7, 0.7, 0.7]),
+                 "to_world": T().translate([0, 1, -1.2]).scale([1.5, 1, 1])},
+        "light": {"type": "directional", "direction": [0, -0.3, -1], "irradiance": {"type": "rgb", "value": 1.0}},
+    })
+    ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
+    ref = indirect_reference(scene, spp=1024, passes=2)
+    e, l1 = energy_ratio(ours, ref), relative_l1(ours, ref)
+    print(f"energy ratio {e:.3f}, relative L1 {l1:.3f}")
+    assert abs(e - 1) < 0.1 and l1 < 0.15
+
+
 def test_registration_follows_variant():
     assert "SGReflectIntegrator" in str(mi.load_dict({"type": "sgreflect"}))
     mi.set_variant("scalar_rgb")

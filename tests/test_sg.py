@@ -240,6 +240,32 @@ def test_warp_matches_ndf_near_peak():
         assert abs(d_warp.sum() / d_true.sum() - 1.0) < 0.01
 
 
+def test_warp_stretch_follows_the_anisotropic_warped_ndf():
+    """Off normal view the warped NDF is broader in the plane of incidence than across it
+    (sg.WarpStretch); the stretched lobe follows it where the isotropic one cannot, and keeps the
+    same peak and integral over the sphere."""
+    n, lam_d = np.array([0.0, 0.0, 1.0]), 200.0
+    for theta_o in (0.8, 1.2):
+        o = np.array([math.sin(theta_o), 0.0, math.cos(theta_o)])
+        axis, lam_w = sg.warp_ndf_lobe(V3d(o), V3d(n), mi.Float64(lam_d))
+        stretch = sg.WarpStretch.of(axis, V3d(n), mi.Float64(math.sqrt(math.cos(theta_o))))
+        axis, lam_w = np3(axis)[0], lam_w.numpy()[0]
+        w = fibonacci_sphere(400000)
+        w = w[w @ axis > math.cos(6.0 / math.sqrt(lam_w * math.cos(theta_o)))]
+        h = (w + o) / np.linalg.norm(w + o, axis=1, keepdims=True)
+        d_true = np.exp(lam_d * (h @ n - 1.0)) * 4 * (o @ n) / (4 * (h @ o))   # per solid angle of w, peak 1
+        pre = np3(stretch.pre(V3d(w)))
+        length = np.linalg.norm(pre, axis=1)
+        d_stretched = np.exp(lam_w * (pre @ axis / length - 1.0)) / length ** 3
+        d_iso = np.exp(lam_w * (w @ axis - 1.0))
+        err = lambda d, truth=d_true: np.max(np.abs(d - truth))
+        # measured (largest error, the peak being 1): at 0.8 rad 0.045 against the isotropic 0.18,
+        # at 1.2 rad 0.13 against 0.50
+        assert err(d_stretched) < 0.3 * err(d_iso)
+        assert err(d_stretched) < {0.8: 0.06, 1.2: 0.16}[theta_o]
+        assert abs(d_stretched.sum() / d_true.sum() - 1.0) < 0.01
+
+
 def test_warp_grazing_is_finite():
     axis, lam = sg.warp_ndf_lobe(mi.Vector3f(1, 0, 0), mi.Vector3f(0, 0, 1), mi.Float(100.0))
     assert np.isclose(lam.numpy()[0], 100.0 / 4e-4) and np.all(np.isfinite(axis.numpy()))
