@@ -11,8 +11,8 @@ directions toward its bounding box (axis a_b, half-angle beta_b):
 - the **bound** [lo, hi] holds every member's value: the solid angle between
   A max(0, cos(angle(n_N, -a_b) + cone_N + beta_b)) / d_max^2 and A / d_min^2, the lobes between their
   values at the nearest and farthest angle the members' axes (within their cone) make with the
-  direction cone, at the sharpness range's ends (which hold the warped lobes' stretch,
-  ``tree.node_lobes``), the reflectors' outgoing factor G1(n.r)/(n.r)
+  direction cone, at the sharpness range's ends and the smallest stretch of the warped lobes (the
+  exact extremes over azimuth, ``sg.stretched_sg_max`` / ``_min``), the reflectors' outgoing factor G1(n.r)/(n.r)
   between its values at the ends of the range of n.r over the normal cone (``_NodeView.outgoing``),
   and the radiance between the members' min and max.
   The receiver's smooth factors are taken at the node (as in the paper; visibility is ignored).
@@ -52,17 +52,6 @@ VISIBILITY_TARGETS = 4
 #: Upper bound of the solid angle for a receiver inside a node's bounding sphere: large but
 #: finite, so that a zero factor next to it still gives 0 (inf x 0 would be NaN).
 OMEGA_INSIDE = 1e30
-
-
-def _angle(u, v):
-    """Angle between unit vectors, accurate near 0 and pi."""
-    return dr.atan2(dr.norm(dr.cross(u, v)), dr.dot(u, v))
-
-
-def _sg_at(sharpness, angle):
-    """exp(lambda (cos angle - 1)) in the cancellation-free form exp(-2 lambda sin^2(angle/2))."""
-    s = dr.sin(0.5 * dr.clip(angle, 0.0, dr.pi))
-    return dr.exp(-2.0 * sharpness * s * s)
 
 
 def _mean(c):
@@ -174,7 +163,7 @@ def _view(b, n, rec, active):
     behind = reach <= 1e-6 * (radius + dr.max(dr.abs(x)))
     d_max = dr.norm(dr.maximum(dr.abs(x - lo), dr.abs(x - hi)))
 
-    theta = _angle(normal, -a_b)            # node normal vs the direction node -> receiver
+    theta = sg.angle_between(normal, -a_b)            # node normal vs the direction node -> receiver
     spread = beta_b + cone
     half = 0.5 * dr.pi
     omega_lo = lambda angle: area * dr.maximum(dr.cos(dr.minimum(angle, dr.pi)), 0.0) / (d_max * d_max)
@@ -187,7 +176,7 @@ def _view(b, n, rec, active):
     omega = dr.abs(dr.dot(S, r)) / d2
     mask_scale = omega * lam_n / (2.0 * dr.pi * (1.0 - dr.exp(-2.0 * lam_n)))
 
-    delta_n = _angle(rec.n, a_b)
+    delta_n = sg.angle_between(rec.n, a_b)
     step = dr.minimum(delta_n, beta_b)
     perp = rec.n - dr.dot(rec.n, a_b) * a_b
     perp_n = dr.norm(perp)
@@ -225,10 +214,10 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
     H, H_hi = rec.glossy_factor(V.r), rec.glossy_factor(V.w_hi)
     # the receiver's glossy lobes over the direction cone, stretched (``tree.node_lobes``) or, in
     # the glossy -> glossy product, isotropic with their amplitudes times rec.lobe_iso
-    delta_x = _angle(V.a_b, rec.lobe_axis)
+    delta_x = sg.angle_between(V.a_b, rec.lobe_axis)
     k = rec.lobe_stretch.s
-    gx_hi = [_sg_at(lam * k * k, delta_x - V.beta_b) / (k * k * k) for lam in rec.lobe_sharpness]
-    gx_lo = [_sg_at(lam / (k * k), delta_x + V.beta_b) * (k * k * k) for lam in rec.lobe_sharpness]
+    gx_hi = [sg.stretched_sg_max(lam, k, delta_x - V.beta_b) for lam in rec.lobe_sharpness]
+    gx_lo = [sg.stretched_sg_min(lam, k, delta_x + V.beta_b) for lam in rec.lobe_sharpness]
     iso_hi, iso_lo = dr.maximum(rec.lobe_iso, 1.0), dr.minimum(rec.lobe_iso, 1.0)
 
     def add(estimate, lo, hi, on):
@@ -274,10 +263,11 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
             omega_hi = dr.select(possible, V.omega_hi, 0.0)
             out, out_lo, out_hi = V.outgoing(front, alpha, ggx)
             A, A_lo, A_hi = dr.select(seen, A * out, 0.0), A_lo * out_lo, A_hi * out_hi
-            delta_r = _angle(V.a_b, axis)
+            delta_r = sg.angle_between(V.a_b, axis)
             spread = V.beta_b + g(mi.Float, 'cone')
-            gr_hi = _sg_at(lam_lo, delta_r - spread)
-            gr_lo = _sg_at(lam_hi, delta_r + spread)
+            stretch_lo = g(mi.Float, 'stretch_lo')
+            gr_hi = sg.stretched_sg_max(lam_lo, stretch_lo, delta_r - spread)
+            gr_lo = sg.stretched_sg_min(lam_hi, stretch_lo, delta_r + spread)
             sums = [mi.Color3f(0.0), mi.Color3f(0.0), mi.Color3f(0.0)]
 
             def term(estimate, lo, hi, on_t):

@@ -198,10 +198,11 @@ def _mapped(T, stretch):
     return replace(T, a=a, w=w, cos_radius=cos_radius)
 
 
-def _may_reach_stretched(T, axis, sharpness, stretch, log_amplitude=0.0):
-    """``_may_reach`` for a stretched lobe: at an angle theta from its axis it is at most
-    s^-3 G(theta; lambda s^2) (``tree.node_lobes``)."""
-    return _may_reach(T, axis, sharpness * stretch.s * stretch.s, log_amplitude - 3.0 * dr.log(stretch.s))
+def _may_reach_stretched(T, axis, sharpness, stretch):
+    """``_may_reach`` for a stretched lobe (``sg.stretched_sg_max`` beyond the angle between the
+    axis and the triangle's bounding cone)."""
+    angle = sg.angle_between(T.w, axis) - dr.acos(dr.clip(T.cos_radius, -1.0, 1.0))
+    return sg.stretched_sg_max(sharpness, stretch.s, angle) > CULL
 
 
 def _lobe_over_triangle(T, axis, sharpness, pieces, active, stretch=None):

@@ -63,6 +63,11 @@ def reflect(d, n):
     return 2.0 * dr.dot(d, n) * n - d
 
 
+def angle_between(u, v):
+    """Angle (rad) between unit vectors, accurate near 0 and pi."""
+    return dr.atan2(dr.norm(dr.cross(u, v)), dr.dot(u, v))
+
+
 def sg_eval(w, axis, sharpness):
     """Unit-amplitude SG value exp(-lam * |w - p|^2 / 2) = exp(lam (w.p - 1)), stable form of §2.1."""
     return dr.exp(-0.5 * sharpness * dr.squared_norm(w - axis))
@@ -160,6 +165,59 @@ class WarpStretch:
         t, b = type(v)(self.t), type(v)(self.b)
         s = type(v.x)(self.s)
         return v + (1.0 / s - 1.0) * dr.dot(v, t) * t + (s - 1.0) * dr.dot(v, b) * b
+
+
+def sg_at_angle(sharpness, angle):
+    """exp(lambda (cos angle - 1)) in the cancellation-free form exp(-2 lambda sin^2(angle/2));
+    angle (rad) clipped to [0, pi]."""
+    s = dr.sin(0.5 * dr.clip(angle, 0.0, dr.pi))
+    return dr.exp(-2.0 * sharpness * s * s)
+
+
+def stretched_sg_max(sharpness, s, angle):
+    """Largest value of a unit SG of `sharpness` stretched by s (``WarpStretch``, peak 1) over the
+    directions at least `angle` (rad) from its axis, in any azimuth: an upper bound that is exact.
+
+    At a given angle theta < pi/2 the lobe is largest along t, where at the mapped angle theta_t
+    (tan theta_t = s tan theta) it is exp(lambda (u - 1)) (1 + k (1 - u^2))^(3/2), u = cos theta_t,
+    k = 1/s^2 - 1: log-concave in u, with its maximum at u* = 2 lambda (1 + k) / (3k +
+    sqrt(9k^2 + 4 lambda^2 k (1 + k))), so the maximum beyond `angle` is there or at `angle`'s own
+    u (the Jacobian lets a broad lobe peak off its axis). Beyond pi/2 the lobe is at most
+    exp(lambda (cos theta_b - 1)) / N_t^3 (tan theta_b = tan theta / s, N_t^2 = cos^2 + s^2 sin^2),
+    which falls with theta. Both fall as lambda or s grow (nodes bound with their smallest)."""
+    angle = dr.clip(angle, 0.0, dr.pi)
+    sin_a, cos_a = dr.maximum(dr.sin(angle), 0.0), dr.cos(angle)     # sin(float(pi)) < 0
+    k = 1.0 / (s * s) - 1.0
+    root = dr.sqrt(9.0 * k * k + 4.0 * sharpness * sharpness * k * (1.0 + k))
+    u_peak = 2.0 * sharpness * (1.0 + k) / dr.maximum(3.0 * k + root, 1e-30)
+    theta_t = dr.atan2(s * sin_a, cos_a)
+    u_at = dr.cos(theta_t)
+    off_axis = u_peak < u_at
+    u = dr.select(off_axis, u_peak, u_at)
+    sin2 = dr.select(off_axis, 1.0 - u * u, dr.square(dr.sin(theta_t)))
+    jacobian = 1.0 + k * sin2
+    front = dr.select(off_axis, dr.exp(sharpness * (u - 1.0)), sg_at_angle(sharpness, theta_t)) \
+        * jacobian * dr.sqrt(jacobian)
+    inv_n_t = dr.rsqrt(cos_a * cos_a + s * s * sin_a * sin_a)
+    behind = sg_at_angle(sharpness, dr.atan2(sin_a / s, cos_a)) * inv_n_t * inv_n_t * inv_n_t
+    return dr.select(angle < 0.5 * dr.pi, front, behind)
+
+
+def stretched_sg_min(sharpness, s, angle):
+    """Smallest value of a unit SG of `sharpness` stretched by s (``WarpStretch``) over the
+    directions at most `angle` (rad) from its axis, in any azimuth: a lower bound, exact up to pi/2.
+
+    Up to pi/2 the lobe is smallest along b, at the mapped angle theta_b (tan theta_b = tan theta
+    / s): exp(lambda (cos theta_b - 1)) (1 - (1 - s^2) sin^2 theta_b)^(3/2), falling with theta;
+    beyond, at least exp(lambda (cos theta_t - 1)) s^3 (tan theta_t = s tan theta). Both fall as
+    lambda grows and as s shrinks (nodes bound with their largest lambda and smallest s)."""
+    angle = dr.clip(angle, 0.0, dr.pi)
+    sin_a, cos_a = dr.maximum(dr.sin(angle), 0.0), dr.cos(angle)     # sin(float(pi)) < 0
+    theta_b = dr.atan2(sin_a / s, cos_a)
+    jacobian = 1.0 - (1.0 - s * s) * dr.square(dr.sin(theta_b))
+    front = sg_at_angle(sharpness, theta_b) * jacobian * dr.sqrt(jacobian)
+    behind = sg_at_angle(sharpness, dr.atan2(s * sin_a, cos_a)) * s * s * s
+    return dr.select(angle <= 0.5 * dr.pi, front, behind)
 
 
 #: SG lobes per NDF. GGX uses all of them: the second and third fit its long tail; Beckmann one.

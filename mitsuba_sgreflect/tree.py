@@ -264,6 +264,7 @@ class NodeLobes:
     amplitude_hi: np.ndarray  # (E, S, 3) largest member peak radiance
     sharpness_lo: np.ndarray  # (E, S) over members with a lobe (inf where none)
     sharpness_hi: np.ndarray  # (E, S)
+    stretch_lo: np.ndarray    # (E, S) smallest member stretch s (``sg.WarpStretch``; 1 where none)
     cone: np.ndarray          # (E, S) half-angle of a cone about `axis` holding every member axis
 
 
@@ -294,9 +295,10 @@ def node_lobes(tree, amplitude, axis, sharpness, stretch, iso):
     The merged lobe keeps the members' total energy (area x amplitude x sphere integral, per
     channel); its axis and sharpness come from the energy-weighted mean resultant vector of
     the members' normalised lobes, so that a node whose members point apart gets a broader lobe.
-    The ranges hold the members' lobes as the leaves evaluate them: stretched (``sg.WarpStretch``,
-    stretch (N, S)), which at an angle theta from the axis lies between s^3 G(theta; lambda / s^2)
-    and s^-3 G(theta; lambda s^2), and isotropic with the amplitude times iso (N, S)."""
+    The ranges hold the members' lobes as the leaves evaluate them: stretched by stretch (N, S)
+    (``sg.WarpStretch``; bounded with the sharpness range and the smallest stretch,
+    ``sg.stretched_sg_max`` / ``sg.stretched_sg_min``), and isotropic with the amplitude times
+    iso (N, S)."""
     N, E, S = tree.n_triangles, len(tree.area), amplitude.shape[1]
     present = amplitude.max(axis=2) > 0
     energy = np.zeros((E, S, 3))
@@ -306,17 +308,16 @@ def node_lobes(tree, amplitude, axis, sharpness, stretch, iso):
     resultant[:N] = np.where(present[:, :, None], axis * (weight[:N] * mean_cosine(sharpness))[:, :, None], 0.0)
     out = NodeLobes(axis=np.zeros((E, S, 3)), sharpness=np.zeros((E, S)), amplitude=np.zeros((E, S, 3)),
                     amplitude_lo=np.zeros((E, S, 3)), amplitude_hi=np.zeros((E, S, 3)),
-                    sharpness_lo=np.full((E, S), np.inf), sharpness_hi=np.zeros((E, S)), cone=np.zeros((E, S)))
+                    sharpness_lo=np.full((E, S), np.inf), sharpness_hi=np.zeros((E, S)),
+                    stretch_lo=np.ones((E, S)), cone=np.zeros((E, S)))
     out.axis[:N] = axis
     out.sharpness[:N] = np.where(present, sharpness, 0.0)
     out.amplitude[:N] = np.where(present[:, :, None], amplitude, 0.0)
-    s3 = (stretch ** 3)[:, :, None]
-    out.amplitude_lo[:N] = out.amplitude[:N] * np.minimum(1.0, iso)[:, :, None] * s3
-    out.amplitude_hi[:N] = out.amplitude[:N] * np.maximum(1.0, iso)[:, :, None] / s3
-    out.sharpness_lo[:N] = np.where(present, sharpness * stretch ** 2, np.inf)
-    out.sharpness_hi[:N] = np.where(present, sharpness / stretch ** 2, 0.0)
-    sharpest = np.zeros((E, S))             # the members' sharpness, unstretched: the merged lobe's cap
-    sharpest[:N] = out.sharpness[:N]
+    out.amplitude_lo[:N] = out.amplitude[:N] * np.minimum(1.0, iso)[:, :, None]
+    out.amplitude_hi[:N] = out.amplitude[:N] * np.maximum(1.0, iso)[:, :, None]
+    out.sharpness_lo[:N] = np.where(present, sharpness, np.inf)
+    out.sharpness_hi[:N] = np.where(present, sharpness, 0.0)
+    out.stretch_lo[:N] = np.where(present, stretch, 1.0)
     for e, ch in tree.levels():
         energy[e] = energy[ch].sum(axis=1)
         weight[e] = weight[ch].sum(axis=1)
@@ -325,7 +326,7 @@ def node_lobes(tree, amplitude, axis, sharpness, stretch, iso):
         out.amplitude_hi[e] = out.amplitude_hi[ch].max(axis=1)
         out.sharpness_lo[e] = out.sharpness_lo[ch].min(axis=1)
         out.sharpness_hi[e] = out.sharpness_hi[ch].max(axis=1)
-        sharpest[e] = sharpest[ch].max(axis=1)
+        out.stretch_lo[e] = out.stretch_lo[ch].min(axis=1)
         length = np.linalg.norm(resultant[e], axis=2)
         ax = resultant[e] / np.maximum(length, 1e-300)[:, :, None]
         out.axis[e] = ax
@@ -336,7 +337,7 @@ def node_lobes(tree, amplitude, axis, sharpness, stretch, iso):
             cone[:, s] = merge_cones(ax[:, s], out.axis[ch][:, :, s], child_cone[:, :, s])
         out.cone[e] = np.where(weight[e] > 0, np.maximum(cone, 0.0), 0.0)
         lam = sharpness_from_mean_cosine(length / np.maximum(weight[e], 1e-300))
-        lam = np.minimum(lam, sharpest[e])
+        lam = np.minimum(lam, out.sharpness_hi[e])
         out.sharpness[e] = np.where(weight[e] > 0, lam, 0.0)
         out.amplitude[e] = np.where(weight[e][:, :, None] > 0, energy[e] / (tree.area[e][:, None, None]
                                     * sphere_integral(np.maximum(lam, 1e-8))[:, :, None]), 0.0)

@@ -266,6 +266,34 @@ def test_warp_stretch_follows_the_anisotropic_warped_ndf():
         assert abs(d_stretched.sum() / d_true.sum() - 1.0) < 0.01
 
 
+def test_stretched_lobe_bounds_hold_and_are_tight():
+    """sg.stretched_sg_max / _min bound the stretched lobe (as WarpStretch maps it) over every
+    azimuth beyond / within an angle, checked on a dense (theta, phi) grid; the upper bound is the
+    grid's maximum (the Jacobian lets broad lobes peak off their axis, which the old bound
+    s^-3 G(lambda s^2) covered 2.5x too loosely at the median)."""
+    rng = np.random.default_rng(5)
+    n = 1500
+    lam, s = 10 ** rng.uniform(-2, 5, n), rng.uniform(0.14, 1, n)
+    angle = rng.uniform(-0.3, math.pi + 0.3, n)
+    hi = sg.stretched_sg_max(mi.Float(lam), mi.Float(s), mi.Float(angle)).numpy()
+    lo = sg.stretched_sg_min(mi.Float(lam), mi.Float(s), mi.Float(angle)).numpy()
+    grid = np.linspace(0, math.pi, 1001)
+    phi = np.concatenate([[0, math.pi / 2], rng.uniform(0, 2 * math.pi, 30)])[None, :]
+    tight = []
+    for i in range(n):
+        a = np.clip(angle[i], 0, math.pi)
+        theta = np.append(grid, a)[:, None]
+        pre = np.stack(np.broadcast_arrays(s[i] * np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi) / s[i],
+                                           np.cos(theta)), -1)
+        length = np.linalg.norm(pre, axis=-1)
+        value = np.exp(lam[i] * (pre[..., 2] / length - 1)) / length ** 3
+        sup, inf = value[theta[:, 0] >= a].max(), value[theta[:, 0] <= a].min()
+        assert sup <= hi[i] * 1.001 + 1e-30 and lo[i] <= inf * 1.001 + 1e-30, (lam[i], s[i], angle[i])
+        if sup > 1e-4 and angle[i] < 1.5:
+            tight.append(hi[i] / sup)
+    assert np.median(tight) < 1.01
+
+
 def test_warp_grazing_is_finite():
     axis, lam = sg.warp_ndf_lobe(mi.Vector3f(1, 0, 0), mi.Vector3f(0, 0, 1), mi.Float(100.0))
     assert np.isclose(lam.numpy()[0], 100.0 / 4e-4) and np.all(np.isfinite(axis.numpy()))

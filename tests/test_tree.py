@@ -118,13 +118,13 @@ def test_node_radiance_and_lobes_aggregate_their_members():
             energy = (A[:, None] * amp[m, s] * reflector_tree.sphere_integral(sharp[m, s])[:, None])[present].sum(0)
             merged = lobes.amplitude[e, s] * A.sum() * reflector_tree.sphere_integral(lobes.sharpness[e, s])
             assert np.allclose(merged, energy, rtol=1e-9)
-            # the ranges hold the stretched lobes (s^3 G(lambda / s^2) ... s^-3 G(lambda s^2)) and the
-            # isotropic ones (amplitude times iso)
-            k, c = stretch[m, s][:, None], iso[m, s][:, None]
-            assert np.allclose(lobes.amplitude_hi[e, s], (amp[m, s] * np.maximum(1, c) / k ** 3).max(0))
-            assert np.allclose(lobes.amplitude_lo[e, s], (amp[m, s] * np.minimum(1, c) * k ** 3).min(0))
-            assert np.isclose(lobes.sharpness_lo[e, s], (sharp[m, s] * k[:, 0] ** 2)[present].min())
-            assert np.isclose(lobes.sharpness_hi[e, s], (sharp[m, s] / k[:, 0] ** 2)[present].max())
+            # the ranges hold the isotropic lobes' amplitudes (times iso) and the smallest stretch
+            c = iso[m, s][:, None]
+            assert np.allclose(lobes.amplitude_hi[e, s], (amp[m, s] * np.maximum(1, c)).max(0))
+            assert np.allclose(lobes.amplitude_lo[e, s], (amp[m, s] * np.minimum(1, c)).min(0))
+            assert np.isclose(lobes.sharpness_lo[e, s], sharp[m, s][present].min())
+            assert np.isclose(lobes.sharpness_hi[e, s], sharp[m, s][present].max())
+            assert np.isclose(lobes.stretch_lo[e, s], stretch[m, s][present].min())
             angle = np.arccos(np.clip(axis[m, s][present] @ lobes.axis[e, s], -1, 1))
             assert np.all(angle <= lobes.cone[e, s] + 1e-9)
             # members pointing apart make the merged lobe broader than the sharpest member
