@@ -159,7 +159,8 @@ def main():
         return np.exp(lam[t, s] * (np.einsum('ij,ij->i', pre, -axis[t, s]) / length - 1)) / length ** 3
 
     # the model's SG radiance: with its smooth factors at every point, and in one direction per
-    # triangle (omega*, as the model takes them, and the SG-weighted mean direction over the triangle)
+    # triangle (omega*, the model's over narrow triangles, and the SG-weighted mean direction, its
+    # over triangles seen wider than one_bounce.MEAN_DIRECTION_RADIUS)
     p_x = dr.gather(mi.Point3f, si.p, dr.zeros(mi.UInt32, N))
     view = one_bounce._reflector(b, mi.UInt32(np.arange(N)), mi.Point3d(p_x), p_x, mi.Bool(True))
     model_sg, one_dir = np.zeros(3), {"omega*": np.zeros(3), "mean": np.zeros(3)}
@@ -194,9 +195,10 @@ def main():
                     ("quadrature, Mitsuba's BSDF, light direction and shading normal at each centroid",
                      through_bsdf(True)),
                     ("quadrature of the model's SG radiance per triangle", model_sg),
-                    ("the same, its smooth factors in one direction per triangle: omega* (as the model)",
-                     one_dir["omega*"]),
-                    ("the same, in the SG-weighted mean direction over each triangle", one_dir["mean"]),
+                    ("the same, its smooth factors in one direction per triangle: omega* (the model's "
+                     "over narrow triangles)", one_dir["omega*"]),
+                    ("the same, in the SG-weighted mean direction over each triangle (the model's over "
+                     "wide ones)", one_dir["mean"]),
                     ("the model without the tree (sgreflect, tree_threshold = 10^9)", model(tree_threshold=10 ** 9)),
                     ("the model (sgreflect, this pixel)", model())]:
         print(f"| {name} | {v.mean():.5f} | {100 * (v.mean() / truth - 1):+.1f} % |")
