@@ -3,7 +3,7 @@
 The warped SG lobes of an NDF (``sg.ndf_lobes`` + ``sg.warp_ndf_lobe``) with their smooth factors
 pulled out do not reflect the same energy as the microfacet BRDF they stand for: the fit is not
 normalised exactly and the warp distorts the lobes at oblique angles. This module tabulates, per
-warp (isotropic, or stretched by ``sg.warp_stretch``), distribution, roughness alpha and cosine of
+warp (isotropic, or stretched by ``sg.WarpStretch``), distribution, roughness alpha and cosine of
 the fixed direction f, the ratio
 
     c = integral of D(h) G(f, v) dv over the hemisphere (Mitsuba's microfacet D and Smith G)
@@ -57,7 +57,7 @@ def _ratios(alpha, cos_fixed, ggx, stretched):
     """c for arrays of (alpha, cos) pairs: exact microfacet energy over the SG model's energy.
 
     The fixed direction is f = (sin, 0, cos); the lobe's axis is its mirror direction; the
-    integration runs over the other direction v. stretched: the lobes are ``sg.warp_stretch``'s
+    integration runs over the other direction v. stretched: the lobes are ``sg.WarpStretch``'s
     (the frame's x axis lies in the plane of incidence, its y axis across it).
     """
     name = 'ggx' if ggx else 'beckmann'
@@ -112,7 +112,7 @@ def device_table():
 
 def correction(alpha, cos_theta, ggx, stretched):
     """Bilinear lookup of c on the device. alpha, cos_theta (of the fixed direction): mi.Float;
-    ggx: mi.Bool; stretched: (Python bool) for lobes stretched by ``sg.warp_stretch``."""
+    ggx: mi.Bool; stretched: (Python bool) for lobes stretched by ``sg.WarpStretch``."""
     buf = device_table()
     la = (dr.log(dr.clip(alpha, ALPHA_MIN, ALPHA_MAX)) - math.log(ALPHA_MIN)) \
         / (math.log(ALPHA_MAX) - math.log(ALPHA_MIN)) * (N_ALPHA - 1)
