@@ -195,9 +195,21 @@ def _view(b, n, rec, active):
         w_hi=w_hi, cos_normal=-dr.dot(normal, r), normal_angle=theta, normal_spread=spread)
 
 
-def _mask_integral(V, axis, sharpness):
-    """Integral of the unit SG G(w; axis, sharpness) against the node's visibility mask."""
-    return V.mask_scale * sg.sg_inner_product(axis, sharpness, V.r, V.mask_sharpness)
+def _mask_integral(V, axis, sharpness, stretch=None):
+    """Integral of the unit SG G(w; axis, sharpness), or of that SG stretched by `stretch`
+    (``sg.WarpStretch``), against the node's visibility mask.
+
+    Stretched: in the lobe's isotropic frame (w' = M^-1 w / |M^-1 w|, dw' = J dw with
+    J = |M^-1 w|^-3) the mask becomes, near r, an SG around r' = M^-1 r / |M^-1 r| of the same
+    peak and an integral J(r) times its own, so its sharpness is lambda_N / J(r)."""
+    if stretch is None:
+        return V.mask_scale * sg.sg_inner_product(axis, sharpness, V.r, V.mask_sharpness)
+    pre = stretch.pre(V.r)
+    inv_length = dr.rsqrt(dr.maximum(dr.squared_norm(pre), 1e-30))
+    jacobian = inv_length * inv_length * inv_length
+    lam = V.mask_sharpness / jacobian
+    scale = V.mask_scale * sg.sg_sphere_integral(V.mask_sharpness) * jacobian / sg.sg_sphere_integral(lam)
+    return scale * sg.sg_inner_product(axis, sharpness, pre * inv_length, lam)
 
 
 def node_estimate(scene, si, data, rec, e, active, visibility):
@@ -240,7 +252,7 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
                 active & dr.any(rec.diffuse > 0))
         if fx['diffuse_glossy']:
             for lam, mu, hi_k, lo_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_hi, gx_lo):
-                add(Ld * H * mu * _mask_integral(V, rec.lobe_axis, lam),
+                add(Ld * H * mu * _mask_integral(V, rec.lobe_axis, lam, rec.lobe_stretch),
                     H * mu * lo_k * Ld_lo_omega, H_hi * mu * hi_k * Ld_hi * V.omega_hi,
                     active & dr.any(rec.specular > 0) & (mu > 0))
 
@@ -266,6 +278,7 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
             delta_r = sg.angle_between(V.a_b, axis)
             spread = V.beta_b + g(mi.Float, 'cone')
             stretch_lo = g(mi.Float, 'stretch_lo')
+            stretch = sg.WarpStretch.of(axis, dr.gather(mi.Vector3f, b['node_normal'], n, active), g(mi.Float, 'stretch'))
             gr_hi = sg.stretched_sg_max(lam_lo, stretch_lo, delta_r - spread)
             gr_lo = sg.stretched_sg_min(lam_hi, stretch_lo, delta_r + spread)
             sums = [mi.Color3f(0.0), mi.Color3f(0.0), mi.Color3f(0.0)]
@@ -275,7 +288,7 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
                     sums[k] = sums[k] + dr.select(on_t, value, 0.0)
 
             if fx['glossy_diffuse']:
-                term(A * diffuse_w * V.cos_x * _mask_integral(V, axis, lam),
+                term(A * diffuse_w * V.cos_x * _mask_integral(V, axis, lam, stretch),
                      A_lo * diffuse_w * V.cos_x_lo * gr_lo * omega_lo, A_hi * diffuse_w * V.cos_x_hi * gr_hi * omega_hi,
                      on & dr.any(rec.diffuse > 0))
             if fx['glossy_glossy']:

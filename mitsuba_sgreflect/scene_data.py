@@ -202,13 +202,13 @@ def prepare(scene, settings: Settings) -> SceneData:
     b['reflector_alpha'] = f32(table['alpha'][tri_mat[order]])
     b['reflector_ggx'] = f32(table['ggx'][tri_mat[order]])
     b['slot_side'] = f32(slot_keys[:, 2])
-    b['lobe_stretch'], b['lobe_iso'] = f32(stretch), f32(iso)      # per triangle and slot
+    b['lobe_iso'] = f32(iso)                                        # per triangle and slot
     # per element (triangles, then inner nodes)
     for side, name in enumerate(('front', 'back')):
         for stat, values in zip(('', '_lo', '_hi'), radiance):
             b[f'radiance_{name}{stat}'] = f32(values[:, side])
     for name in ('axis', 'sharpness', 'amplitude', 'amplitude_lo', 'amplitude_hi', 'sharpness_lo',
-                 'sharpness_hi', 'stretch_lo', 'cone'):
+                 'sharpness_hi', 'stretch', 'stretch_lo', 'cone'):
         values = getattr(lobes, name)
         b['lobe_' + name] = f32(np.where(np.isfinite(values), values, 3e38))
     # per inner node

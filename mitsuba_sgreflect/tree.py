@@ -264,7 +264,8 @@ class NodeLobes:
     amplitude_hi: np.ndarray  # (E, S, 3) largest member peak radiance
     sharpness_lo: np.ndarray  # (E, S) over members with a lobe (inf where none)
     sharpness_hi: np.ndarray  # (E, S)
-    stretch_lo: np.ndarray    # (E, S) smallest member stretch s (``sg.WarpStretch``; 1 where none)
+    stretch: np.ndarray       # (E, S) the members' energy-weighted mean stretch s (``sg.WarpStretch``)
+    stretch_lo: np.ndarray    # (E, S) smallest member stretch s (1 where none)
     cone: np.ndarray          # (E, S) half-angle of a cone about `axis` holding every member axis
 
 
@@ -309,7 +310,7 @@ def node_lobes(tree, amplitude, axis, sharpness, stretch, iso):
     out = NodeLobes(axis=np.zeros((E, S, 3)), sharpness=np.zeros((E, S)), amplitude=np.zeros((E, S, 3)),
                     amplitude_lo=np.zeros((E, S, 3)), amplitude_hi=np.zeros((E, S, 3)),
                     sharpness_lo=np.full((E, S), np.inf), sharpness_hi=np.zeros((E, S)),
-                    stretch_lo=np.ones((E, S)), cone=np.zeros((E, S)))
+                    stretch=np.ones((E, S)), stretch_lo=np.ones((E, S)), cone=np.zeros((E, S)))
     out.axis[:N] = axis
     out.sharpness[:N] = np.where(present, sharpness, 0.0)
     out.amplitude[:N] = np.where(present[:, :, None], amplitude, 0.0)
@@ -317,7 +318,9 @@ def node_lobes(tree, amplitude, axis, sharpness, stretch, iso):
     out.amplitude_hi[:N] = out.amplitude[:N] * np.maximum(1.0, iso)[:, :, None]
     out.sharpness_lo[:N] = np.where(present, sharpness, np.inf)
     out.sharpness_hi[:N] = np.where(present, sharpness, 0.0)
-    out.stretch_lo[:N] = np.where(present, stretch, 1.0)
+    out.stretch[:N] = out.stretch_lo[:N] = np.where(present, stretch, 1.0)
+    stretch_sum = np.zeros((E, S))
+    stretch_sum[:N] = weight[:N] * out.stretch[:N]
     for e, ch in tree.levels():
         energy[e] = energy[ch].sum(axis=1)
         weight[e] = weight[ch].sum(axis=1)
@@ -327,6 +330,8 @@ def node_lobes(tree, amplitude, axis, sharpness, stretch, iso):
         out.sharpness_lo[e] = out.sharpness_lo[ch].min(axis=1)
         out.sharpness_hi[e] = out.sharpness_hi[ch].max(axis=1)
         out.stretch_lo[e] = out.stretch_lo[ch].min(axis=1)
+        stretch_sum[e] = stretch_sum[ch].sum(axis=1)
+        out.stretch[e] = np.where(weight[e] > 0, stretch_sum[e] / np.maximum(weight[e], 1e-300), 1.0)
         length = np.linalg.norm(resultant[e], axis=2)
         ax = resultant[e] / np.maximum(length, 1e-300)[:, :, None]
         out.axis[e] = ax

@@ -76,8 +76,9 @@ def test_indirect_matches_path_tracer(case):
 def test_rough_metal_floor_seen_low_and_lit_at_grazing():
     """A rough GGX floor (alpha 0.5) seen at ~65 degrees from its normal reflects a diffuse wall
     (diffuse -> glossy), and lit at 73 degrees reflects a directional light onto it (glossy ->
-    diffuse): the warped lobes' anisotropy matters there (sg.WarpStretch). Measured: energy 1.30
-    and relative L1 0.30 with isotropic lobes."""
+    diffuse): the warped lobes' anisotropy matters there (sg.WarpStretch), in the leaves and in the
+    tree's node estimates. Measured: energy 1.30 / relative L1 0.30 with isotropic lobes, 1.09 / 0.11
+    with isotropic node estimates, 1.02 / 0.05 with both stretched."""
     scene = mi.load_dict({
         "type": "scene",
         "sensor": sensor(24, origin=(0, 1.2, 3.0), target=(0, 0, 0)),
@@ -91,7 +92,7 @@ def test_rough_metal_floor_seen_low_and_lit_at_grazing():
     ref = indirect_reference(scene, spp=1024, passes=2)
     e, l1 = energy_ratio(ours, ref), relative_l1(ours, ref)
     print(f"energy ratio {e:.3f}, relative L1 {l1:.3f}")
-    assert abs(e - 1) < 0.1 and l1 < 0.15
+    assert abs(e - 1) < 0.06 and l1 < 0.09
 
 
 def test_registration_follows_variant():

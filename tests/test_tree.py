@@ -125,6 +125,8 @@ def test_node_radiance_and_lobes_aggregate_their_members():
             assert np.isclose(lobes.sharpness_lo[e, s], sharp[m, s][present].min())
             assert np.isclose(lobes.sharpness_hi[e, s], sharp[m, s][present].max())
             assert np.isclose(lobes.stretch_lo[e, s], stretch[m, s][present].min())
+            w = (A[:, None] * amp[m, s] * reflector_tree.sphere_integral(sharp[m, s])[:, None]).mean(1)
+            assert np.isclose(lobes.stretch[e, s], (w * stretch[m, s]).sum() / w.sum())
             angle = np.arccos(np.clip(axis[m, s][present] @ lobes.axis[e, s], -1, 1))
             assert np.all(angle <= lobes.cone[e, s] + 1e-9)
             # members pointing apart make the merged lobe broader than the sharpest member
