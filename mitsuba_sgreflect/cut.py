@@ -15,7 +15,10 @@ directions toward its bounding box (axis a_b, half-angle beta_b):
   exact extremes over azimuth, ``sg.stretched_sg_max`` / ``_min``), the reflectors' outgoing factor G1(n.r)/(n.r)
   between its values at the ends of the range of n.r over the normal cone (``_NodeView.outgoing``),
   and the radiance between the members' min and max.
-  The receiver's smooth factors are taken at the node (as in the paper; visibility is ignored).
+  The receiver's smooth factors are taken at the node (as in the paper; visibility is ignored), and
+  so is the reflector lobes' shape factor (``reflected_light.lobe_shape_factor``, of the merged
+  lobe around the node normal toward the node's centre), which scales estimate and bound alike:
+  the bound holds the members up to how much their shape factors differ from the node's.
   The estimate is clamped into the bound; the node's error is hi - lo (mean over RGB). A node
   whose bounding box lies behind the receiver's tangent plane brings no light (estimate and bound
   0): without this test a receiver on a floor or wall refined its own surface's tree, whose bound
@@ -43,7 +46,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import sg
-from .reflected_light import COS_EPS, outgoing_factor, transmission
+from .reflected_light import COS_EPS, outgoing_factor, shape_factor, transmission
 from .visibility import raytrace, receiver as receiver_visibility
 
 #: Shadow rays per node estimate (``raytrace``): toward its grandchildren's representatives
@@ -278,7 +281,11 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
             delta_r = sg.angle_between(V.a_b, axis)
             spread = V.beta_b + g(mi.Float, 'cone')
             stretch_lo = g(mi.Float, 'stretch_lo')
-            stretch = sg.WarpStretch.of(axis, dr.gather(mi.Vector3f, b['node_normal'], n, active), g(mi.Float, 'stretch'))
+            normal = dr.gather(mi.Vector3f, b['node_normal'], n, active)
+            stretch = sg.WarpStretch.of(axis, normal, g(mi.Float, 'stretch'))
+            # the merged lobe's shape factor toward the node's centre scales estimate and bound alike
+            shape = shape_factor(b, s, on, axis, dr.select(front, normal, -normal), lam, alpha, ggx)
+            shaped = lambda stretch: [shape(V.r, stretch) * x for x in (A, A_lo, A_hi)]
             gr_hi = sg.stretched_sg_max(lam_lo, stretch_lo, delta_r - spread)
             gr_lo = sg.stretched_sg_min(lam_hi, stretch_lo, delta_r + spread)
             sums = [mi.Color3f(0.0), mi.Color3f(0.0), mi.Color3f(0.0)]
@@ -288,15 +295,17 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
                     sums[k] = sums[k] + dr.select(on_t, value, 0.0)
 
             if fx['glossy_diffuse']:
-                term(A * diffuse_w * V.cos_x * _mask_integral(V, axis, lam, stretch),
-                     A_lo * diffuse_w * V.cos_x_lo * gr_lo * omega_lo, A_hi * diffuse_w * V.cos_x_hi * gr_hi * omega_hi,
+                a, a_lo, a_hi = shaped(stretch)
+                term(a * diffuse_w * V.cos_x * _mask_integral(V, axis, lam, stretch),
+                     a_lo * diffuse_w * V.cos_x_lo * gr_lo * omega_lo, a_hi * diffuse_w * V.cos_x_hi * gr_hi * omega_hi,
                      on & dr.any(rec.diffuse > 0))
             if fx['glossy_glossy']:
+                a, a_lo, a_hi = shaped(None)
                 for lam_x, mu, hi_k, lo_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_hi, gx_lo):
                     p, lam_p, log_mu = sg.sg_product(axis, lam, rec.lobe_axis, lam_x)
-                    term(A * H * mu * rec.lobe_iso * dr.exp(log_mu) * _mask_integral(V, p, lam_p),
-                         A_lo * H * mu * iso_lo * lo_k * gr_lo * omega_lo,
-                         A_hi * H_hi * mu * iso_hi * hi_k * gr_hi * omega_hi,
+                    term(a * H * mu * rec.lobe_iso * dr.exp(log_mu) * _mask_integral(V, p, lam_p),
+                         a_lo * H * mu * iso_lo * lo_k * gr_lo * omega_lo,
+                         a_hi * H_hi * mu * iso_hi * hi_k * gr_hi * omega_hi,
                          on & dr.any(rec.specular > 0) & (mu > 0))
             return s + 1, est + sums[0], lo_sum + sums[1], hi_sum + sums[2]
         _, est, lo_sum, hi_sum = dr.while_loop((mi.UInt32(0), est, lo_sum, hi_sum),

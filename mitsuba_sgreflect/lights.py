@@ -50,10 +50,15 @@ def reflecting_emitters(scene):
     return [e for e in scene.emitters() if not e.is_environment()]
 
 
+def is_delta(emitter):
+    """Point, spot or directional light: one sample, reflected as a point light."""
+    return mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaPosition) or \
+        mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection)
+
+
 def _emitter_samples(emitter, area_samples):
     """Stratified 2-D sample values for one emitter: one for delta lights, k x k for the rest."""
-    delta = mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaPosition) or \
-        mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection)
+    delta = is_delta(emitter)
     k = 1 if delta else max(1, int(round(np.sqrt(area_samples))))
     g = (np.arange(k) + 0.5) / k
     u, v = np.meshgrid(g, g, indexing='ij')

@@ -7,14 +7,16 @@ triangles seen wider than MEAN_DIRECTION_RADIUS, the lobe's mean direction over 
 
   diffuse -> diffuse  L_d T(n_T.r) k_d/pi T(n.omega*) T(n.o) max(0, n . Gamma_T)   (Gamma_T exact)
   diffuse -> glossy   L_d T(n_T.r) H(omega*) S_T(p_x, lambda_x)
-  glossy  -> diffuse  A O(omega*) k_d/pi T(n.omega*) T(n.o) max(0, n.omega*) S_T(-i_r, lambda_r)
-  glossy  -> glossy   A O(omega*) H(omega*) mu S_T(p, lambda),  (p, lambda, log mu) = product of the two lobes
+  glossy  -> diffuse  A O(omega*) R(omega*) k_d/pi T(n.omega*) T(n.o) max(0, n.omega*) S_T(-i_r, lambda_r)
+  glossy  -> glossy   A O(omega*) R(omega*) H(omega*) mu S_T(p, lambda),  (p, lambda, log mu) = product of the two lobes
 
 with the receiver's glossy lobes p_x = reflect(o, n), lambda_x = lambda_D / (4 n.o) (one per NDF
 lobe, ``sg.ndf_lobes``; their terms are summed), the smooth factor
 H(w) = k_s mu_D c F(w.h) G1(n.w) G1(n.o) / (4 n.o) (c: ``lobe_energy``), the reflector's outgoing
 factor O(w) = G1(n_T.r)/(n_T.r) toward r = -w (``reflected_light.outgoing_factor``, n_T its shading
-normal at the centroid), and S_T the SG integral over Omega_T
+normal at the centroid), the reflector lobe's shape factor R(w), the exact reflection of a point
+light's NDF lobe over the model lobe toward r (``reflected_light.lobe_shape_factor``; 1 for area
+lights), and S_T the SG integral over Omega_T
 (``triangle.sg_triangle_integral``, Float64). In the two terms with one warped lobe (diffuse ->
 glossy, glossy -> diffuse) the lobe is stretched as the warp stretches it (``sg.WarpStretch``:
 broader in its plane of incidence, sharper across it) and S_T is taken over the mapped triangle;
@@ -32,7 +34,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import cut, lobe_energy, sg, triangle
-from .reflected_light import outgoing_factor, transmission
+from .reflected_light import outgoing_factor, shape_factor, transmission
 from .visibility import raytrace, receiver as receiver_visibility
 
 COS_EPS = 1e-4
@@ -307,6 +309,7 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
             lam = dr.gather(mi.Float, b['lobe_sharpness'], j, lit)
             iso = dr.gather(mi.Float, b['lobe_iso'], j, lit)
             stretch = sg.WarpStretch.of(axis, n_s, dr.gather(mi.Float, b['lobe_stretch'], j, lit))
+            shape = shape_factor(b, s, lit, axis, side * n_s, lam, alpha, ggx)
             gd = lit & has_diffuse & _may_reach_stretched(T, axis, lam, stretch) if fx['glossy_diffuse'] \
                 else mi.Bool(False)
             gg = [mi.Bool(False)] * sg.NDF_LOBES
@@ -318,7 +321,7 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
             term = mi.Color3f(0.0)
             if fx['glossy_diffuse']:
                 S, w = _lobe_over_triangle(_mapped(T, stretch), axis, lam, pieces, gd & (seen > 0), stretch)
-                term += rec.diffuse_factor(w) * (dr.maximum(dr.dot(rec.n, w), 0.0) * toward(w) * S)
+                term += rec.diffuse_factor(w) * (dr.maximum(dr.dot(rec.n, w), 0.0) * toward(w) * shape(w, stretch) * S)
             if fx['glossy_glossy']:
                 for lam_x, mu, on_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gg):
                     # the product lobe in Float64: its sharpness and log-amplitude come from
@@ -326,7 +329,8 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
                     p, lam_p, log_mu = sg.sg_product(mi.Vector3d(axis), mi.Float64(lam),
                                                      mi.Vector3d(rec.lobe_axis), mi.Float64(lam_x))
                     S, w = _lobe_over_triangle(T, p, lam_p, pieces, on_k & (seen > 0))
-                    term += rec.glossy_factor(w) * (mu * rec.lobe_iso * iso * toward(w) * S * mi.Float(dr.exp(log_mu)))
+                    term += rec.glossy_factor(w) * (mu * rec.lobe_iso * iso * toward(w) * shape(w, None) * S
+                                                    * mi.Float(dr.exp(log_mu)))
             return s + 1, seen, acc + A * term * dr.maximum(seen, 0.0)
         _, _, L = dr.while_loop((mi.UInt32(0), seen, L), lambda s, seen, acc: on & (s < data.n_slots), body,
                                 labels=('s', 'seen', 'L'), label='sgreflect_lobe_slots')

@@ -19,12 +19,17 @@ shading normal at the centroid (flipped for two-sided materials lit from behind)
 The factor G1(n.r)/(n.r) (``outgoing_factor``) is applied at render time, toward each receiver:
 taking it at the lobe's centre (n.r = n.i) instead made a caustic 12 % too dark, as a receiver
 off the mirror direction sees the reflector at a flatter angle, where the radiance D/(4 n.r) is
-larger (benchmarks/caustic_breakdown.py on scenes/glossy_ring.xml).
+larger (benchmarks/caustic_breakdown.py on scenes/glossy_ring.xml). So is, for point lights, the
+lobe's shape factor (``lobe_shape_factor``): the exact warped NDF lobe over the model's, which
+corrects the symmetric lobe where the true reflection is not symmetric (at grazing incidence:
+a GGX 0.25 floor lit at 73 degrees sent 1.17x the path tracer's light onto a wall, 0.98x with it;
+benchmarks/unseen_configurations.py).
 
 r points away from the reflector (toward the receiver). Everything here is numpy/Dr.Jit in the
 pre-render step; the receiver-side integral is in ``one_bounce``.
 """
 from dataclasses import dataclass
+import math
 
 import numpy as np
 import drjit as dr
@@ -75,6 +80,53 @@ def outgoing_factor(cos_r, alpha, ggx):
     c = dr.clip(cos_r, COS_EPS, 1.0)
     g1 = dr.select(ggx, sg.smith_g1(c, alpha, 'ggx'), sg.smith_g1(c, alpha, 'beckmann'))
     return dr.select(cos_r > 0, g1 / c, 0.0)
+
+
+#: Range of ``lobe_shape_factor``: beyond it the exact lobe and the model are both negligible
+#: (or the model's far tail stands for light it was not fitted to).
+SHAPE_MIN, SHAPE_MAX = 0.1, 10.0
+
+
+def lobe_shape_factor(r, axis, normal, sharpness, stretch, correction):
+    """The exact reflection of a point light's NDF lobe over the model's SG lobe, toward r.
+
+    The model lobe (unit peak around `axis`, stretched by `stretch` (``sg.WarpStretch``) or
+    isotropic for None, times its energy correction `correction`) stands for the NDF lobe
+    exp(lambda_d (h.n - 1)) of the half vector h = (i + r) / |i + r|, with i the light direction
+    (the mirror of the axis about the reflector's `normal`, on its lit side) and
+    lambda_d = 4 (n.i) `sharpness`. The warp is exact only near the axis: at grazing incidence the
+    true reflection leans away from the horizon (the half vectors tilted away from the light
+    reflect below it), which the symmetric lobe cannot follow. Taken toward each receiver as a
+    smooth factor, like ``outgoing_factor``, it makes the reflector's radiance exact in that
+    direction. r, axis: unit, away from the reflector. Returns a Float in [SHAPE_MIN, SHAPE_MAX]
+    (computed in logs, so both lobes may underflow)."""
+    cos_i = dr.maximum(dr.dot(normal, axis), COS_EPS)
+    i = 2.0 * cos_i * normal - axis
+    h = dr.normalize(i + r)
+    log_exact = 4.0 * cos_i * sharpness * (dr.dot(h, normal) - 1.0)
+    if stretch is None:
+        log_model = sharpness * (dr.dot(r, axis) - 1.0)
+    else:
+        pre = stretch.pre(r)
+        length = dr.maximum(dr.norm(pre), 1e-30)
+        log_model = sharpness * (dr.dot(pre, axis) / length - 1.0) - 3.0 * dr.log(length)
+    log_ratio = log_exact - log_model - dr.log(dr.maximum(correction, 1e-30))
+    return dr.exp(dr.clip(log_ratio, math.log(SHAPE_MIN), math.log(SHAPE_MAX)))
+
+
+def shape_factor(b, s, active, axis, normal, sharpness, alpha, ggx):
+    """(w, stretch) -> ``lobe_shape_factor`` of lobe slot s toward a receiver, at render time
+    (w: receiver -> reflector; axis: the lobe's, as seen from the receiver; normal: the
+    reflector's on the lobe's side; stretch: the lobe's ``sg.WarpStretch``, or None for the
+    isotropic lobe with its own energy correction). 1 for an area light's slot (slot_point 0):
+    the exact form holds for a point light's lobe, not for its convolution with an SG light."""
+    point = dr.gather(mi.Float, b['slot_point'], s, active) > 0
+    cos_i = dr.dot(normal, -axis)
+
+    def factor(w, stretch):
+        c = lobe_energy.correction(alpha, cos_i, ggx, stretch is not None)
+        return dr.select(point, lobe_shape_factor(-w, -axis, normal, sharpness, stretch, c), 1.0)
+    return factor
 
 
 def reflected_light(face_normals, shading_normals, tri_material, incident, table):

@@ -202,6 +202,7 @@ def prepare(scene, settings: Settings) -> SceneData:
     b['reflector_alpha'] = f32(table['alpha'][tri_mat[order]])
     b['reflector_ggx'] = f32(table['ggx'][tri_mat[order]])
     b['slot_side'] = f32(slot_keys[:, 2])
+    b['slot_point'] = f32([lights.is_delta(emitters[k]) for k in slot_keys[:, 0]])
     b['lobe_iso'] = f32(iso)                                        # per triangle and slot
     # per element (triangles, then inner nodes)
     for side, name in enumerate(('front', 'back')):

@@ -95,6 +95,34 @@ def test_rough_metal_floor_seen_low_and_lit_at_grazing():
     assert abs(e - 1) < 0.06 and l1 < 0.09
 
 
+def test_glossy_floor_lit_at_grazing_lights_the_wall_right():
+    """A GGX 0.25 floor lit at 73 degrees before a diffuse wall: the wall's indirect light is the
+    floor's glossy -> diffuse term alone. The warped lobe is symmetric about the mirror direction,
+    the true reflection is not (reflected_light.lobe_shape_factor). Measured (wall energy / rel L1):
+    1.18 / 0.18 with the symmetric lobe alone, 0.98 / 0.07 with the shape factor."""
+    scene = mi.load_dict({
+        "type": "scene",
+        "sensor": sensor(24, origin=(0, 1.2, 3.0), target=(0, 0, 0)),
+        "floor": {"type": "rectangle", "bsdf": rough_conductor(0.25, "ggx", "Al"),
+                  "to_world": T().rotate([1, 0, 0], -90).scale([3, 3, 1])},
+        "wall": {"type": "rectangle", "bsdf": diffuse([0.7, 0.7, 0.7]),
+                 "to_world": T().translate([0, 1, -1.2]).scale([1.5, 1, 1])},
+        "light": {"type": "directional", "direction": [0, -0.3, -1], "irradiance": {"type": "rgb", "value": 1.0}},
+    })
+    ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
+    ref = indirect_reference(scene, spp=1024, passes=2)
+    sens = scene.sensors()[0]
+    w, h = sens.film().crop_size()
+    xs, ys = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    ray, _ = sens.sample_ray(0.0, 0.5, mi.Point2f(xs.ravel() / w, ys.ravel() / h), mi.Point2f(0.5))
+    wall = next(s for s in scene.shapes() if s.id() == "wall")
+    on_wall = np.asarray((scene.ray_intersect(ray).shape == mi.ShapePtr(wall)).numpy()).reshape(h, w)
+    e, l1 = energy_ratio(ours[on_wall], ref[on_wall]), relative_l1(ours[on_wall], ref[on_wall])
+    print(f"wall: energy ratio {e:.3f}, relative L1 {l1:.3f}")
+    assert on_wall.sum() > 100
+    assert abs(e - 1) < 0.06 and l1 < 0.12
+
+
 def test_registration_follows_variant():
     assert "SGReflectIntegrator" in str(mi.load_dict({"type": "sgreflect"}))
     mi.set_variant("scalar_rgb")
