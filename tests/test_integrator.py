@@ -73,21 +73,28 @@ def test_indirect_matches_path_tracer(case):
     assert l1 < 0.35
 
 
-def test_rough_metal_floor_seen_low_and_lit_at_grazing():
-    """A rough GGX floor (alpha 0.5) seen at ~65 degrees from its normal reflects a diffuse wall
-    (diffuse -> glossy), and lit at 73 degrees reflects a directional light onto it (glossy ->
-    diffuse): the warped lobes' anisotropy matters there (sg.WarpStretch), in the leaves and in the
-    tree's node estimates. Measured: energy 1.30 / relative L1 0.30 with isotropic lobes, 1.09 / 0.11
-    with isotropic node estimates, 1.02 / 0.05 with both stretched."""
-    scene = mi.load_dict({
+def _floor_before_wall(alpha):
+    """A GGX aluminium floor of roughness alpha before a diffuse wall, seen at ~65 degrees from
+    its normal and lit at 73 degrees by a directional light (24 x 24)."""
+    return mi.load_dict({
         "type": "scene",
         "sensor": sensor(24, origin=(0, 1.2, 3.0), target=(0, 0, 0)),
-        "floor": {"type": "rectangle", "bsdf": rough_conductor(0.5, "ggx", "Al"),
+        "floor": {"type": "rectangle", "bsdf": rough_conductor(alpha, "ggx", "Al"),
                   "to_world": T().rotate([1, 0, 0], -90).scale([3, 3, 1])},
         "wall": {"type": "rectangle", "bsdf": diffuse([0.7, 0.7, 0.7]),
                  "to_world": T().translate([0, 1, -1.2]).scale([1.5, 1, 1])},
         "light": {"type": "directional", "direction": [0, -0.3, -1], "irradiance": {"type": "rgb", "value": 1.0}},
     })
+
+
+def test_rough_metal_floor_seen_low_and_lit_at_grazing():
+    """A rough GGX floor (alpha 0.5) seen at ~65 degrees from its normal reflects a diffuse wall
+    (diffuse -> glossy), and lit at 73 degrees reflects a directional light onto it (glossy ->
+    diffuse): the warped lobes' anisotropy matters there (sg.WarpStretch), in the leaves and in the
+    tree's node estimates. Measured: energy 1.30 / relative L1 0.30 with isotropic lobes, 1.09 / 0.11
+    with isotropic node estimates, 1.02 / 0.05 with both stretched, 1.00 / 0.06 with the lobe shape
+    factor too (reflected_light.lobe_shape_factor)."""
+    scene = _floor_before_wall(0.5)
     ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
     ref = indirect_reference(scene, spp=1024, passes=2)
     e, l1 = energy_ratio(ours, ref), relative_l1(ours, ref)
@@ -100,15 +107,7 @@ def test_glossy_floor_lit_at_grazing_lights_the_wall_right():
     floor's glossy -> diffuse term alone. The warped lobe is symmetric about the mirror direction,
     the true reflection is not (reflected_light.lobe_shape_factor). Measured (wall energy / rel L1):
     1.18 / 0.18 with the symmetric lobe alone, 0.98 / 0.07 with the shape factor."""
-    scene = mi.load_dict({
-        "type": "scene",
-        "sensor": sensor(24, origin=(0, 1.2, 3.0), target=(0, 0, 0)),
-        "floor": {"type": "rectangle", "bsdf": rough_conductor(0.25, "ggx", "Al"),
-                  "to_world": T().rotate([1, 0, 0], -90).scale([3, 3, 1])},
-        "wall": {"type": "rectangle", "bsdf": diffuse([0.7, 0.7, 0.7]),
-                 "to_world": T().translate([0, 1, -1.2]).scale([1.5, 1, 1])},
-        "light": {"type": "directional", "direction": [0, -0.3, -1], "irradiance": {"type": "rgb", "value": 1.0}},
-    })
+    scene = _floor_before_wall(0.25)
     ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
     ref = indirect_reference(scene, spp=1024, passes=2)
     sens = scene.sensors()[0]
