@@ -14,12 +14,13 @@ import argparse
 import logging
 import time
 
+import drjit as dr
 import numpy as np
 import mitsuba as mi
 
 mi.set_variant("llvm_ad_rgb")
 import mitsuba_sgreflect  # noqa: E402,F401  (registers 'sgreflect')
-from mitsuba_sgreflect import compare  # noqa: E402
+from mitsuba_sgreflect import compare, indirect_pass  # noqa: E402
 
 T = mi.ScalarTransform4f
 LIGHT = {"type": "point", "position": [0.0, 1.2, 1.6], "intensity": {"type": "rgb", "value": 6.0}}
@@ -109,12 +110,9 @@ def indirect_reference(scene, spp, seed=1000):
 
 def shape_mask(scene, shape_id):
     """(h, w) bool: pixels whose centre sees the shape named shape_id first."""
-    sensor = scene.sensors()[0]
-    w, h = sensor.film().crop_size()
-    xs, ys = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f(xs.ravel() / w, ys.ravel() / h), mi.Point2f(0.5))
-    target = next(s for s in scene.shapes() if s.id() == shape_id)
-    return np.asarray((scene.ray_intersect(ray).shape == mi.ShapePtr(target)).numpy()).reshape(h, w)
+    target = mi.ShapePtr(next(s for s in scene.shapes() if s.id() == shape_id))
+    return indirect_pass.pixel_centres(lambda ray: dr.select(scene.ray_intersect(ray).shape == target, 1.0, 0.0),
+                                       scene.sensors()[0]) > 0
 
 
 def main():

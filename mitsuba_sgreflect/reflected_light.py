@@ -25,8 +25,10 @@ corrects the symmetric lobe where the true reflection is not symmetric (at grazi
 a GGX 0.25 floor lit at 73 degrees sent 1.17x the path tracer's light onto a wall, 0.98x with it;
 benchmarks/unseen_configurations.py).
 
-r points away from the reflector (toward the receiver). Everything here is numpy/Dr.Jit in the
-pre-render step; the receiver-side integral is in ``one_bounce``.
+r points away from the reflector (toward the receiver). The lobes are built here in the
+pre-render step (numpy/Dr.Jit); the two factors taken toward each receiver (``outgoing_factor``,
+``shape_factor``) are traced into the render kernel, whose receiver-side integral is in
+``one_bounce``.
 """
 from dataclasses import dataclass
 import math

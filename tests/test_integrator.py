@@ -1,11 +1,12 @@
 """The sgreflect plugin against Mitsuba's own integrators, and its handling of bad input."""
 import logging
 
+import drjit as dr
 import numpy as np
 import pytest
 import mitsuba as mi
 
-from mitsuba_sgreflect import geometry, scene_data
+from mitsuba_sgreflect import geometry, indirect_pass, scene_data
 from conftest import (T, diffuse, energy_ratio, indirect_reference, plane_and_panel, relative_l1,
                       render, rough_conductor, sensor)
 
@@ -110,12 +111,9 @@ def test_glossy_floor_lit_at_grazing_lights_the_wall_right():
     scene = _floor_before_wall(0.25)
     ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
     ref = indirect_reference(scene, spp=1024, passes=2)
-    sens = scene.sensors()[0]
-    w, h = sens.film().crop_size()
-    xs, ys = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    ray, _ = sens.sample_ray(0.0, 0.5, mi.Point2f(xs.ravel() / w, ys.ravel() / h), mi.Point2f(0.5))
-    wall = next(s for s in scene.shapes() if s.id() == "wall")
-    on_wall = np.asarray((scene.ray_intersect(ray).shape == mi.ShapePtr(wall)).numpy()).reshape(h, w)
+    wall = mi.ShapePtr(next(s for s in scene.shapes() if s.id() == "wall"))
+    on_wall = indirect_pass.pixel_centres(lambda ray: dr.select(scene.ray_intersect(ray).shape == wall, 1.0, 0.0),
+                                          scene.sensors()[0]) > 0
     e, l1 = energy_ratio(ours[on_wall], ref[on_wall]), relative_l1(ours[on_wall], ref[on_wall])
     print(f"wall: energy ratio {e:.3f}, relative L1 {l1:.3f}")
     assert on_wall.sum() > 100
