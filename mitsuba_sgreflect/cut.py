@@ -34,9 +34,12 @@ the room left covers both children's needs, the child visited first may use all 
 sibling's need, else a part in proportion to its need, and the sibling gets whatever the first
 one left. Where the room cannot meet the threshold, the threshold both children are refined to
 is raised to the one the room can meet (``_raised``), so that a lower ``cut_error`` than the
-budget allows changes little (measured: up to 18 % worse, ``benchmarks/cut_knobs.py``). Roots share the budget the same way, in their order. (A single
-budget for the whole traversal was spent on the first subtrees when the threshold asked for more
-than it held, and the rest accepted near the root: a lower ``cut_error`` gave a worse image.)
+budget allows changes little (measured, ``benchmarks/cut_knobs.py``: on the Cornell box
+cut_error 0.002 -> 0.0005 is 2.6 % worse against brute force; a split in proportion to the
+needs alone made it 13 % better but the default cut 45 % slower). Roots share the budget the
+same way, in their order. (A single budget for the whole traversal was spent on the first
+subtrees when the threshold asked for more than it held, and the rest accepted near the root: a
+lower ``cut_error`` gave a worse image.)
 Leaves are evaluated exactly by ``one_bounce``. The traversal (see ``tree_radiance``) vectorises
 where a priority queue would not: all lanes step together, each on its own node.
 """
@@ -224,6 +227,7 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
     V = _view(b, n, rec, active)
     active = active & ~V.behind
     rep = dr.gather(mi.UInt32, b['node_representative'], n, active)
+    normal = dr.gather(mi.Vector3f, b['node_normal'], n, active)
     est, lo_sum, hi_sum = mi.Color3f(0.0), mi.Color3f(0.0), mi.Color3f(0.0)
     diffuse_w = rec.diffuse_factor(V.r)
     H, H_hi = rec.glossy_factor(V.r), rec.glossy_factor(V.w_hi)
@@ -245,7 +249,7 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
         side = lambda name: [dr.gather(mi.Color3f, b[f'radiance_{name}{s}'], e, active) for s in ('', '_lo', '_hi')]
         (mf, lf, hf), (mb, lb, hb) = side('front'), side('back')
         eta = dr.gather(mi.Float, b['tri_diffuse_eta'], rep, active)
-        Ld = dr.select(V.front, mf, mb) * transmission(dr.abs(dr.dot(V.r, dr.gather(mi.Vector3f, b['node_normal'], n, active))), eta)
+        Ld = dr.select(V.front, mf, mb) * transmission(dr.abs(dr.dot(V.r, normal)), eta)
         Ld_hi = dr.maximum(dr.select(V.front_possible, hf, 0.0), dr.select(V.back_possible, hb, 0.0))
         Ld_lo_omega = dr.select(V.front_certain, lf * V.omega_lo_front, 0.0) + \
             dr.select(V.back_certain, lb * V.omega_lo_back, 0.0)
@@ -281,31 +285,30 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
             delta_r = sg.angle_between(V.a_b, axis)
             spread = V.beta_b + g(mi.Float, 'cone')
             stretch_lo = g(mi.Float, 'stretch_lo')
-            normal = dr.gather(mi.Vector3f, b['node_normal'], n, active)
             stretch = sg.WarpStretch.of(axis, normal, g(mi.Float, 'stretch'))
-            # the merged lobe's shape factor toward the node's centre scales estimate and bound alike
+            # the merged lobe's shape factor toward the node's centre (over the part of the lobe
+            # the node's mask holds) scales estimate and bound alike
             shape = shape_factor(b, s, on, axis, dr.select(front, normal, -normal), lam, alpha, ggx)
-            shaped = lambda stretch: [shape(V.r, stretch) * x for x in (A, A_lo, A_hi)]
             gr_hi = sg.stretched_sg_max(lam_lo, stretch_lo, delta_r - spread)
             gr_lo = sg.stretched_sg_min(lam_hi, stretch_lo, delta_r + spread)
             sums = [mi.Color3f(0.0), mi.Color3f(0.0), mi.Color3f(0.0)]
 
-            def term(estimate, lo, hi, on_t):
+            def term(factor, estimate, lo, hi, on_t):
                 for k, value in enumerate((dr.clip(estimate, lo, hi), lo, hi)):
-                    sums[k] = sums[k] + dr.select(on_t, value, 0.0)
+                    sums[k] = sums[k] + dr.select(on_t, factor * value, 0.0)
 
             if fx['glossy_diffuse']:
-                a, a_lo, a_hi = shaped(stretch)
-                term(a * diffuse_w * V.cos_x * _mask_integral(V, axis, lam, stretch),
-                     a_lo * diffuse_w * V.cos_x_lo * gr_lo * omega_lo, a_hi * diffuse_w * V.cos_x_hi * gr_hi * omega_hi,
+                mask = _mask_integral(V, axis, lam, stretch)
+                term(shape(V.r, stretch, mask), A * diffuse_w * V.cos_x * mask,
+                     A_lo * diffuse_w * V.cos_x_lo * gr_lo * omega_lo, A_hi * diffuse_w * V.cos_x_hi * gr_hi * omega_hi,
                      on & dr.any(rec.diffuse > 0))
             if fx['glossy_glossy']:
-                a, a_lo, a_hi = shaped(None)
                 for lam_x, mu, hi_k, lo_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_hi, gx_lo):
                     p, lam_p, log_mu = sg.sg_product(axis, lam, rec.lobe_axis, lam_x)
-                    term(a * H * mu * rec.lobe_iso * dr.exp(log_mu) * _mask_integral(V, p, lam_p),
-                         a_lo * H * mu * iso_lo * lo_k * gr_lo * omega_lo,
-                         a_hi * H_hi * mu * iso_hi * hi_k * gr_hi * omega_hi,
+                    mask = dr.exp(log_mu) * _mask_integral(V, p, lam_p)
+                    term(shape(V.r, None, mask), A * H * mu * rec.lobe_iso * mask,
+                         A_lo * H * mu * iso_lo * lo_k * gr_lo * omega_lo,
+                         A_hi * H_hi * mu * iso_hi * hi_k * gr_hi * omega_hi,
                          on & dr.any(rec.specular > 0) & (mu > 0))
             return s + 1, est + sums[0], lo_sum + sums[1], hi_sum + sums[2]
         _, est, lo_sum, hi_sum = dr.while_loop((mi.UInt32(0), est, lo_sum, hi_sum),

@@ -14,6 +14,7 @@ surface merge their corners' cuts, and the rest select their own (``cut_points``
 samples always select their own.
 """
 from dataclasses import dataclass
+import logging
 
 import numpy as np
 import drjit as dr
@@ -24,6 +25,8 @@ from .device_arrays import to_device
 
 #: Neighbouring pixels whose normals differ by more than this (cosine) mark a crease.
 CREASE_COS = 0.9
+
+log = logging.getLogger("sgreflect")
 
 
 def _rays(sensor, px, py, size):
@@ -65,7 +68,7 @@ def edge_pixels(shape, normal):
 
 
 def render(shade_fn, sensor, edge_spp, shared=None):
-    """The indirect image (h, w, 3) as numpy float32.
+    """The indirect image (h, w, 3) as numpy float32; non-finite pixels are reported and set to 0.
 
     shade_fn(ray, cuts) -> (Color3f radiance, UInt32 shape id, Vector3f normal) for a wavefront
     of rays, cuts being None (each ray selects its own cut), a ``cut.CutRecord`` or a
@@ -89,6 +92,11 @@ def render(shade_fn, sensor, edge_spp, shared=None):
         py = (ey[:, None] + oy[None, :]).ravel()
         Ls, _, _ = _shade(shade_fn, sensor, px, py, (w, h))
         img[ey, ex] = Ls.reshape(len(ex), k * k, 3).mean(axis=1)
+    bad = ~np.isfinite(img).all(axis=2)
+    if bad.any():
+        log.warning("sgreflect: the one-bounce light of %d of %d pixels is not finite and is set to 0 "
+                    "(a numerical failure of the SG model: please report the scene)", bad.sum(), bad.size)
+        img[bad] = 0.0
     return img.astype(np.float32)
 
 

@@ -255,7 +255,7 @@ def make_integrator_class():
             L, size = one_bounce.indirect(scene, si, self.data, rec, on, self.opts["pieces"],
                                           self.data.receiver_visibility, self._cut_error, self._max_cut, cuts)
             shape = dr.select(valid, dr.reinterpret_array(mi.UInt32, si.shape), 0xFFFFFFFF)
-            return dr.select(dr.isfinite(L), L, 0.0), shape, dr.select(valid, si.n, 0.0), valid, size
+            return L, shape, dr.select(valid, si.n, 0.0), valid, size
 
         def cut_size_image(self, scene, sensor=0):
             """(h, w) numpy array: elements evaluated per receiver at each pixel centre (0: no receiver)."""
@@ -271,7 +271,7 @@ def make_integrator_class():
                 L, valid, _ = self.direct_integrator.sample(scene, sampler, ray, medium, active)
             if self.opts["indirect"] and self._indirect_in_sample:
                 Li, _, _, hit, _ = self._shade_indirect(scene, ray, active)
-                L += Li
+                L += dr.select(dr.isfinite(Li), Li, 0.0)     # in Mitsuba's sample loop: zeroed unreported
                 if not self.opts["direct"]:
                     valid = hit
             return L, valid, []

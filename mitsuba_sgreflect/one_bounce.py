@@ -321,7 +321,7 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
             term = mi.Color3f(0.0)
             if fx['glossy_diffuse']:
                 S, w = _lobe_over_triangle(_mapped(T, stretch), axis, lam, pieces, gd & (seen > 0), stretch)
-                term += rec.diffuse_factor(w) * (dr.maximum(dr.dot(rec.n, w), 0.0) * toward(w) * shape(w, stretch) * S)
+                term += rec.diffuse_factor(w) * (dr.maximum(dr.dot(rec.n, w), 0.0) * toward(w) * shape(w, stretch, S) * S)
             if fx['glossy_glossy']:
                 for lam_x, mu, on_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gg):
                     # the product lobe in Float64: its sharpness and log-amplitude come from
@@ -329,8 +329,9 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
                     p, lam_p, log_mu = sg.sg_product(mi.Vector3d(axis), mi.Float64(lam),
                                                      mi.Vector3d(rec.lobe_axis), mi.Float64(lam_x))
                     S, w = _lobe_over_triangle(T, p, lam_p, pieces, on_k & (seen > 0))
-                    term += rec.glossy_factor(w) * (mu * rec.lobe_iso * iso * toward(w) * shape(w, None) * S
-                                                    * mi.Float(dr.exp(log_mu)))
+                    weight = mi.Float(dr.exp(log_mu))
+                    term += rec.glossy_factor(w) * (mu * rec.lobe_iso * iso * toward(w) * shape(w, None, S * weight)
+                                                    * S * weight)
             return s + 1, seen, acc + A * term * dr.maximum(seen, 0.0)
         _, _, L = dr.while_loop((mi.UInt32(0), seen, L), lambda s, seen, acc: on & (s < data.n_slots), body,
                                 labels=('s', 'seen', 'L'), label='sgreflect_lobe_slots')

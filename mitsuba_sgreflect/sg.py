@@ -156,15 +156,16 @@ class WarpStretch:
 
     def pre(self, v):
         """M^-1 v (the lobe's isotropic frame) for vectors v of the type of t and b."""
-        t, b = type(v)(self.t), type(v)(self.b)
-        s = type(v.x)(self.s)
-        return v + (s - 1.0) * dr.dot(v, t) * t + (1.0 / s - 1.0) * dr.dot(v, b) * b
+        return self._scaled(v, type(v.x)(self.s))
 
     def post(self, v):
         """M v: a direction of the isotropic frame back in the lobe's."""
+        return self._scaled(v, 1.0 / type(v.x)(self.s))
+
+    def _scaled(self, v, s):
+        """v scaled by s along t and by 1/s along b."""
         t, b = type(v)(self.t), type(v)(self.b)
-        s = type(v.x)(self.s)
-        return v + (1.0 / s - 1.0) * dr.dot(v, t) * t + (s - 1.0) * dr.dot(v, b) * b
+        return v + (s - 1.0) * dr.dot(v, t) * t + (1.0 / s - 1.0) * dr.dot(v, b) * b
 
 
 def sg_at_angle(sharpness, angle):

@@ -322,3 +322,26 @@ def test_environment_light_is_direct_only_and_reported():
     del d["env"]
     without = render(d, {"type": "sgreflect", "direct": False}, spp=1)
     assert np.all(np.isfinite(with_env)) and np.allclose(with_env, without, atol=1e-6)
+
+
+def test_non_finite_indirect_light_is_reported_and_set_to_zero():
+    """The indirect pass's last guard: a NaN or inf from the model is named in a warning, never
+    written into the image (and the finite pixels are left alone)."""
+    sensor = mi.load_dict({"type": "perspective", "film": {"type": "hdrfilm", "width": 6, "height": 4}})
+
+    def shade(ray, cuts):
+        width = dr.width(ray.d.x)
+        L = dr.select(ray.d.x > 0, mi.Color3f(dr.nan, 1.0, dr.inf), mi.Color3f(2.0))
+        return L, dr.zeros(mi.UInt32, width), dr.zeros(mi.Vector3f, width) + mi.Vector3f(0, 0, 1)
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logging.getLogger("sgreflect").addHandler(handler)
+    try:
+        img = indirect_pass.render(shade, sensor, edge_spp=1)
+    finally:
+        logging.getLogger("sgreflect").removeHandler(handler)
+    bad = (img == 0).all(axis=2)
+    assert np.isfinite(img).all() and bad.sum() == 12
+    assert np.allclose(img[~bad], 2.0, rtol=1e-5)
+    assert any("12 of 24 pixels is not finite" in r.getMessage() and r.levelno == logging.WARNING for r in records)
