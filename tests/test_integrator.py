@@ -1,4 +1,5 @@
 """The sgreflect plugin against Mitsuba's own integrators, and its handling of bad input."""
+import contextlib
 import logging
 
 import drjit as dr
@@ -307,17 +308,24 @@ def test_edge_supersampling_reduces_silhouette_error():
     assert err[16] < 0.9 * err[1]
 
 
-def test_environment_light_is_direct_only_and_reported():
-    d = plane_and_panel(rough_conductor(0.2), res=16)
-    d["env"] = {"type": "constant", "radiance": {"type": "rgb", "value": 0.3}}
+@contextlib.contextmanager
+def _sgreflect_log():
+    """The records the 'sgreflect' logger emits inside the block (it does not propagate)."""
     records = []
     handler = logging.Handler()
     handler.emit = records.append
     logging.getLogger("sgreflect").addHandler(handler)
     try:
-        with_env = render(d, {"type": "sgreflect", "direct": False}, spp=1)
+        yield records
     finally:
         logging.getLogger("sgreflect").removeHandler(handler)
+
+
+def test_environment_light_is_direct_only_and_reported():
+    d = plane_and_panel(rough_conductor(0.2), res=16)
+    d["env"] = {"type": "constant", "radiance": {"type": "rgb", "value": 0.3}}
+    with _sgreflect_log() as records:
+        with_env = render(d, {"type": "sgreflect", "direct": False}, spp=1)
     assert any("environment light" in r.getMessage() and r.levelno == logging.WARNING for r in records)
     del d["env"]
     without = render(d, {"type": "sgreflect", "direct": False}, spp=1)
@@ -333,14 +341,8 @@ def test_non_finite_indirect_light_is_reported_and_set_to_zero():
         width = dr.width(ray.d.x)
         L = dr.select(ray.d.x > 0, mi.Color3f(dr.nan, 1.0, dr.inf), mi.Color3f(2.0))
         return L, dr.zeros(mi.UInt32, width), dr.zeros(mi.Vector3f, width) + mi.Vector3f(0, 0, 1)
-    records = []
-    handler = logging.Handler()
-    handler.emit = records.append
-    logging.getLogger("sgreflect").addHandler(handler)
-    try:
+    with _sgreflect_log() as records:
         img = indirect_pass.render(shade, sensor, edge_spp=1)
-    finally:
-        logging.getLogger("sgreflect").removeHandler(handler)
     bad = (img == 0).all(axis=2)
     assert np.isfinite(img).all() and bad.sum() == 12
     assert np.allclose(img[~bad], 2.0, rtol=1e-5)
