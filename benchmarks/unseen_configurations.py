@@ -8,7 +8,7 @@ relative L1 between its two halves, divided by 2). The "grazing floor" rows also
 numbers over the wall alone, whose indirect light is the floor's glossy -> diffuse term only.
 
 Run from the repository root:
-    .venv/bin/python benchmarks/unseen_configurations.py --res 24 --spp 1024
+    .venv/bin/python benchmarks/unseen_configurations.py --res 24 --spp 1024 [--cases sphere "GGX 0.25"]
 """
 import argparse
 import logging
@@ -119,6 +119,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--res", type=int, default=24)
     ap.add_argument("--spp", type=int, default=1024, help="reference samples per pixel (md3 and md2 each)")
+    ap.add_argument("--cases", nargs="+", metavar="TEXT", help="only the cases whose name contains one of these")
     args = ap.parse_args()
     logging.getLogger("sgreflect").setLevel(logging.WARNING)
     print(f"indirect light against path md3 - md2 at {args.spp} spp, {args.res}x{args.res}\n")
@@ -127,6 +128,7 @@ def main():
     start = time.perf_counter()
     runs = [(name, build(args.res), None) for name, build in CASES.items()]
     runs += [(f"grazing floor, GGX {a}", grazing_floor(args.res, a), "wall") for a in GRAZING_ALPHAS]
+    runs = [run for run in runs if not args.cases or any(text in run[0] for text in args.cases)]
     for name, scene_dict, part in runs:
         scene = mi.load_dict(scene_dict)
         ours, _ = compare.timed_render(scene, mi.load_dict({"type": "sgreflect", "direct": False}), spp=1)

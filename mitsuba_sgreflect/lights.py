@@ -36,13 +36,17 @@ class IncidentLight:
     irradiance: (rgb) irradiance on a plane facing the sample, W/m^2 (no cosine), already
         multiplied by the sample's weight 1/K and by its visibility.
     inv_sharpness: 1/lambda of the sample seen as an SG light; 0 for point and directional lights.
+    distance: from the centroid to the light sample (for an area light: the irradiance-weighted
+        mean over its samples; inf for directional lights), in scene units.
     light: index of the emitter in ``reflecting_emitters(scene)``.
     """
     triangle: np.ndarray
     direction: np.ndarray
     irradiance: np.ndarray
     inv_sharpness: np.ndarray
+    distance: np.ndarray
     light: np.ndarray
+
 
 
 def reflecting_emitters(scene):
@@ -93,6 +97,9 @@ def incident_light(scene, centroids, face_normals, vis_points, bulge, area_sampl
         ds, spec = sample_emitter(emitter, centroids, face_normals, uv)
         d, target = _rows(ds.d, N * K), _rows(ds.p, N * K)
         E = _rows(spec, N * K) / K
+        directional = mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection)
+        dist = np.full(N * K, np.inf) if directional else \
+            np.broadcast_to(np.asarray(ds.dist.numpy(), np.float64).reshape(-1), (N * K,)).copy()
         if delta:
             inv_lambda = np.zeros(N * K)
         else:
@@ -100,7 +107,6 @@ def incident_light(scene, centroids, face_normals, vis_points, bulge, area_sampl
             # A sample stands for 1/(K pdf) sr of the light; an SG with that integral has lambda = 2 pi K pdf.
             inv_lambda = np.where(pdf > 0, 1.0 / (2 * np.pi * K * np.maximum(pdf, 1e-30)), 0.0)
         if visibility != 'none':
-            directional = mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection)
             p, n, tgt = _shadow_rays(vis_points, face_normals, bulge, target, centroids, K, directional)
             if visibility == 'raytrace':
                 vis = raytrace.unblocked(scene, p.reshape(-1, 3), n.reshape(-1, 3), tgt.reshape(-1, 3))
@@ -115,26 +121,27 @@ def incident_light(scene, centroids, face_normals, vis_points, bulge, area_sampl
                 E = E * vis.reshape(N * K)[:, None]
         E = np.where(np.isfinite(E), E, 0.0)
         if K > 1:
-            d, E, inv_lambda = _merge_samples(d.reshape(N, K, 3), E.reshape(N, K, 3),
-                                              inv_lambda.reshape(N, K), face_normals)
+            d, E, inv_lambda, dist = _merge_samples(d.reshape(N, K, 3), E.reshape(N, K, 3),
+                                                    inv_lambda.reshape(N, K), dist.reshape(N, K), face_normals)
             tri = np.arange(N)
         keep = E.max(axis=1) > 0
-        rows.append(IncidentLight(tri[keep], d[keep], E[keep], inv_lambda[keep],
+        rows.append(IncidentLight(tri[keep], d[keep], E[keep], inv_lambda[keep], dist[keep],
                                   np.full(int(keep.sum()), index)))
     if not rows:
-        return IncidentLight(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0),
+        return IncidentLight(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0),
                              np.zeros(0, np.int64))
     return IncidentLight(*(np.concatenate([getattr(r, f) for r in rows])
-                           for f in ('triangle', 'direction', 'irradiance', 'inv_sharpness', 'light')))
+                           for f in ('triangle', 'direction', 'irradiance', 'inv_sharpness', 'distance', 'light')))
 
 
-def _merge_samples(d, E, inv_lambda, normals):
+def _merge_samples(d, E, inv_lambda, dist, normals):
     """One SG light per triangle from its K samples of an area light (d, E: (N, K, 3)).
 
     Axis: the irradiance-weighted mean direction; width: the spread of the sample directions
     (von Mises-Fisher estimate 1/lambda = (1 - r^2) / (r (3 - r^2)) from the mean resultant
     length r) plus the samples' own mean width; irradiance: the sum, scaled so that the merged
-    light gives the triangle the same cosine-weighted irradiance as its samples.
+    light gives the triangle the same cosine-weighted irradiance as its samples; distance: the
+    irradiance-weighted mean of the samples'.
     """
     w = E.sum(axis=2)
     W = w.sum(axis=1)
@@ -147,7 +154,8 @@ def _merge_samples(d, E, inv_lambda, normals):
     cos_axis = np.abs(np.einsum('nj,nj->n', axis, normals))
     scale = np.einsum('nk,nk->n', w, cos_k) / np.maximum(W * cos_axis, 1e-12)
     scale = np.where(cos_axis > 1e-3, np.minimum(scale, 4.0), 1.0)
-    return axis, E.sum(axis=1) * scale[:, None], inv
+    distance = np.einsum('nk,nk->n', w, dist) / np.maximum(W, 1e-300)
+    return axis, E.sum(axis=1) * scale[:, None], inv, np.where(W > 0, distance, 1.0)
 
 
 def shadow_crossed(scene, tris, points, area_samples=4):

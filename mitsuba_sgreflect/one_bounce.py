@@ -20,7 +20,17 @@ lights), and S_T the SG integral over Omega_T
 (``triangle.sg_triangle_integral``, Float64). In the two terms with one warped lobe (diffuse ->
 glossy, glossy -> diffuse) the lobe is stretched as the warp stretches it (``sg.WarpStretch``:
 broader in its plane of incidence, sharper across it) and S_T is taken over the mapped triangle;
-the product of two lobes (glossy -> glossy) stays isotropic, with its own energy correction. ``triangle_radiance`` evaluates one triangle: its
+the product of two lobes (glossy -> glossy) stays isotropic, with its own energy correction.
+In the glossy -> diffuse term the reflector lobe's axis varies over the triangle (the vertex
+normals of a curved surface, the light's direction from each vertex): the triangle is first
+warped so that the axis is fixed over it, to first order, and S_T scaled by the ratio of the
+solid angles (``_focused``; the smooth factors are taken at the point of T that omega* of the
+warped triangle stands for). This is the focusing inside a triangle that makes a caustic: on the
+ring the indirect image's rel L1 against the path tracer went 0.0361 -> 0.0316 (brute force
+0.0302), against quadrature of the varying axis the median error 9 % -> 0.6 %
+(tests/test_triangle.py). The same warp of the product lobe (glossy -> glossy, the product's
+axis turning by its share of the reflector axis's turn) changed nothing on the ring (0.0316)
+and made its indirect pass 54 % slower, so it is not done there. ``triangle_radiance`` evaluates one triangle: its
 diffuse terms, then a symbolic loop over its lobe slots (one per light, NDF lobe and side);
 ``indirect`` loops over the triangles outside any tree and hands the trees to ``cut``. The terms
 a scene lacks are not traced at all. Directions point away from the surface they belong to.
@@ -200,6 +210,74 @@ def _mapped(T, stretch):
     return replace(T, a=a, w=w, cos_radius=cos_radius)
 
 
+#: A warped triangle (``_focused``) holding less than this fraction of the triangle's solid angle
+#: counts as focused to a point: its integral is the triangle's solid angle times the lobe at the
+#: warped centroid.
+FOCUS_MIN_RATIO = 1e-4
+
+
+@dataclass
+class _Focus:
+    """A reflector triangle seen through the variation of a lobe's axis over it (``_focused``)."""
+    T: _Reflector       # the warped triangle (unit vertex directions), where the lobe's axis is fixed
+    omega: mi.Float     # Omega_T [sr]
+    jacobian: mi.Float  # Omega_T / Omega_T'
+    point: mi.Bool      # the warped triangle has collapsed (FOCUS_MIN_RATIO)
+    back: object        # omega' (a direction of the warped triangle) -> the direction of T it stands for
+
+    def integral(self, S_warped, lobe_at_centre):
+        """The lobe's integral over T from its integral over the warped triangle, or, where that
+        collapsed, from the lobe's value at the warped centroid."""
+        return dr.select(self.point, self.omega * lobe_at_centre, S_warped * self.jacobian)
+
+
+def _focused(T, axis, deviation):
+    """Triangle T warped so that the lobe's axis is the same over it, to first order.
+
+    The axis of a curved (or nearby-lit) reflector's lobe differs from vertex to vertex: p_k =
+    p - d_k at vertex k (p: `axis`, as seen from the receiver; d_k: the vertex's deviation,
+    ``reflected_light.vertex_axis_deviation``, which points away from the reflector like the lobe's
+    own axis). The lobe toward
+    direction w, exp(lambda (w.p(w) - 1)), is then the fixed lobe at w' = Q(w)^T w, Q(w) the
+    rotation taking p to p(w). With w' taken linear over the triangle (each vertex direction
+    rotated by its own Q_k^T, the rotation taking p_k to p), the integral over Omega_T is the
+    integral of the fixed lobe over the warped triangle Omega_T' times Omega_T / Omega_T'. That is
+    the focusing within a triangle that makes a caustic: where the reflected axes converge on the
+    receiver the warped triangle shrinks around the axis, and the receiver sees the whole triangle
+    at the lobe's peak. Float64 (the deviations are small differences of directions)."""
+    p = mi.Vector3d(axis)
+    has_axis = dr.squared_norm(p) > 0                   # (inactive lanes gather none)
+    p = dr.select(has_axis, dr.normalize(p), 0.0)
+    w = [dr.normalize(a) for a in T.a]
+    warped = []
+    for w_k, d_k in zip(w, deviation):
+        p_k = dr.normalize(p - mi.Vector3d(d_k))
+        # rotation taking p_k to p: v -> c v + u x v + u (u.v) / (1 + c), u = p_k x p, c = p_k.p
+        u, c = dr.cross(p_k, p), dr.dot(p_k, p)
+        rotated = c * w_k + dr.cross(u, w_k) + u * (dr.dot(u, w_k) / dr.maximum(1.0 + c, 1e-12))
+        warped.append(dr.select(has_axis & (c > -0.5), rotated, w_k))
+    omega = triangle.solid_angle(*T.a)
+    omega_w = triangle.solid_angle(*warped)
+    point = omega_w <= FOCUS_MIN_RATIO * omega
+    centre = dr.normalize(warped[0] + warped[1] + warped[2])
+    cos_radius = dr.minimum(dr.minimum(dr.dot(centre, warped[0]), dr.dot(centre, warped[1])),
+                            dr.dot(centre, warped[2]))
+    volume = dr.dot(warped[0], dr.cross(warped[1], warped[2]))
+
+    def back(direction):
+        """The direction of T at the same (gnomonic) barycentric coordinates in the warped
+        triangle as `direction` (clipped to the triangle; its centroid where it collapsed)."""
+        q = mi.Vector3d(direction)
+        inv_volume = dr.select(point, 0.0, dr.rcp(volume))
+        beta = [dr.dot(q, dr.cross(warped[(k + 1) % 3], warped[(k + 2) % 3])) * inv_volume for k in range(3)]
+        beta = [dr.select(point, 1.0, dr.maximum(b_k, 0.0)) for b_k in beta]
+        mapped = beta[0] * w[0] + beta[1] * w[1] + beta[2] * w[2]
+        return mi.Vector3f(dr.select(dr.squared_norm(mapped) > 0, dr.normalize(mapped), T.w))
+    return _Focus(T=replace(T, a=warped, w=mi.Vector3f(centre), cos_radius=mi.Float(cos_radius)),
+                  omega=mi.Float(omega), jacobian=mi.Float(dr.select(point, 0.0, omega / dr.maximum(omega_w, 1e-300))),
+                  point=point, back=back)
+
+
 def _may_reach_stretched(T, axis, sharpness, stretch):
     """``_may_reach`` for a stretched lobe (``sg.stretched_sg_max`` beyond the angle between the
     axis and the triangle's bounding cone)."""
@@ -310,8 +388,11 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
             iso = dr.gather(mi.Float, b['lobe_iso'], j, lit)
             stretch = sg.WarpStretch.of(axis, n_s, dr.gather(mi.Float, b['lobe_stretch'], j, lit))
             shape = shape_factor(b, s, lit, axis, side * n_s, lam, alpha, ggx)
-            gd = lit & has_diffuse & _may_reach_stretched(T, axis, lam, stretch) if fx['glossy_diffuse'] \
-                else mi.Bool(False)
+            gd = mi.Bool(False)
+            if fx['glossy_diffuse']:
+                deviation = [dr.gather(mi.Vector3f, b[f'lobe_deviation{k}'], j, lit) for k in range(3)]
+                focus = _focused(T, axis, deviation)
+                gd = lit & has_diffuse & _may_reach_stretched(focus.T, axis, lam, stretch)
             gg = [mi.Bool(False)] * sg.NDF_LOBES
             if fx['glossy_glossy']:
                 for k, (lam_x, mu) in enumerate(zip(rec.lobe_sharpness, rec.lobe_amplitude)):
@@ -320,8 +401,12 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
             seen = visibility_for(seen, functools.reduce(operator.or_, gg, gd))
             term = mi.Color3f(0.0)
             if fx['glossy_diffuse']:
-                S, w = _lobe_over_triangle(_mapped(T, stretch), axis, lam, pieces, gd & (seen > 0), stretch)
-                term += rec.diffuse_factor(w) * (dr.maximum(dr.dot(rec.n, w), 0.0) * toward(w) * shape(w, stretch, S) * S)
+                S, w_focus = _lobe_over_triangle(_mapped(focus.T, stretch), axis, lam, pieces, gd & (seen > 0),
+                                                 stretch)
+                S = focus.integral(S, dr.exp(sg.stretched_sg_log(focus.T.w, axis, lam, stretch)))
+                w = focus.back(w_focus)
+                term += rec.diffuse_factor(w) * (dr.maximum(dr.dot(rec.n, w), 0.0) * toward(w)
+                                                 * shape(w_focus, stretch, S) * S)
             if fx['glossy_glossy']:
                 for lam_x, mu, on_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gg):
                     # the product lobe in Float64: its sharpness and log-amplitude come from

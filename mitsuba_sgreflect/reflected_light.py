@@ -57,6 +57,7 @@ class ReflectedLight:
     lobe_amplitude: np.ndarray   # (M, 3) radiance at the lobe's peak
     lobe_stretch: np.ndarray     # (M,) s of the lobe's sg.WarpStretch
     lobe_iso: np.ndarray         # (M,) c_iso / c: the amplitude factor of the isotropic lobe
+    lobe_deviation: np.ndarray   # (M, 3, 3) the axis at each vertex minus lobe_axis
 
 
 def _f(x):
@@ -106,12 +107,7 @@ def lobe_shape_factor(r, axis, normal, sharpness, stretch, correction):
     i = 2.0 * cos_i * normal - axis
     h = dr.normalize(i + r)
     log_exact = 4.0 * cos_i * sharpness * (dr.dot(h, normal) - 1.0)
-    if stretch is None:
-        log_model = sharpness * (dr.dot(r, axis) - 1.0)
-    else:
-        pre = stretch.pre(r)
-        length = dr.maximum(dr.norm(pre), 1e-30)
-        log_model = sharpness * (dr.dot(pre, axis) / length - 1.0) - 3.0 * dr.log(length)
+    log_model = sg.stretched_sg_log(r, axis, sharpness, stretch)
     log_ratio = log_exact - log_model - dr.log(dr.maximum(correction, 1e-30))
     return dr.exp(dr.clip(log_ratio, math.log(SHAPE_MIN), math.log(SHAPE_MAX)))
 
@@ -145,8 +141,10 @@ def shape_factor(b, s, active, axis, normal, sharpness, alpha, ggx):
     return factor
 
 
-def reflected_light(face_normals, shading_normals, tri_material, incident, table):
-    """Combine incident light with each triangle's material (table: materials.material_table)."""
+def reflected_light(tris, tri_material, incident, table):
+    """Combine incident light with each triangle's material (tris: geometry.Triangles;
+    table: materials.material_table)."""
+    face_normals, shading_normals = tris.face_normals, tris.shading_normals
     N = len(face_normals)
     t = incident.triangle
     m = tri_material[t]
@@ -160,7 +158,7 @@ def reflected_light(face_normals, shading_normals, tri_material, incident, table
     lit &= cos_i > 0
     t, m, i, n, cos_i, sign = t[lit], m[lit], i[lit], n[lit], cos_i[lit], sign[lit]
     E, light = incident.irradiance[lit], incident.light[lit]
-    inv_l = incident.inv_sharpness[lit]
+    inv_l, dist = incident.inv_sharpness[lit], incident.distance[lit]
 
     # Diffuse part, summed per triangle and side.
     T_i = _np(transmission(_f(cos_i), _f(table['diffuse_eta'][m])))
@@ -170,14 +168,40 @@ def reflected_light(face_normals, shading_normals, tri_material, incident, table
 
     # Glossy lobes: one per light sample and SG lobe of the material's NDF.
     g = table['specular'][m].max(axis=1) > 0
-    t, m, i, n, cos_i, sign, E, inv_l, light = (a[g] for a in (t, m, i, n, cos_i, sign, E, inv_l, light))
+    t, m, i, n, cos_i, sign, E, inv_l, light, dist = (a[g] for a in (t, m, i, n, cos_i, sign, E, inv_l, light,
+                                                                     dist))
     rows = [_glossy_lobes(i, n, cos_i, E, inv_l, table, m, k) for k in range(table['ndf_sharpness'].shape[1])]
     amp, axis, lam, stretch, iso = (np.concatenate([r[f] for r in rows]) for f in range(5))
+    deviation = np.tile(vertex_axis_deviation(tris, t, i, dist, sign, rows[0][1]), (len(rows), 1, 1))
     ndf = np.repeat(np.arange(len(rows)), len(t))
     t, sign, light = np.tile(t, len(rows)), np.tile(sign, len(rows)), np.tile(light, len(rows))
     keep = (amp.max(axis=1) > 0) & np.isfinite(amp).all(axis=1) & np.isfinite(lam)
     return ReflectedLight(diffuse, t[keep], light[keep], ndf[keep], sign[keep], axis[keep], lam[keep], amp[keep],
-                          stretch[keep], iso[keep])
+                          stretch[keep], iso[keep], deviation[keep])
+
+
+#: Largest length of a vertex's axis deviation (``vertex_axis_deviation``); beyond it (a vertex
+#: lit from behind its own normal) the first-order warp it feeds would be meaningless.
+MAX_DEVIATION = 0.5
+
+
+def vertex_axis_deviation(tris, t, i, dist, sign, axis):
+    """(M, 3, 3): the lobe axis at each vertex of triangle t minus the lobe's `axis` (M, 3),
+    for light from direction i (M, 3; unit, from the centroid) at distance dist (M,; inf for a
+    directional light): reflect(l_k, n_k) - axis with l_k the direction from vertex k toward the
+    light and n_k its vertex normal on the lit side (sign). Each deviation is shortened to at
+    most MAX_DEVIATION. The render kernel warps each triangle by these (``one_bounce._focused``)."""
+    V = tris.vertices[t]
+    centroid = V.mean(axis=1)
+    inv_d = np.where(np.isfinite(dist), 1.0 / np.maximum(dist, 1e-30), 0.0)
+    l = i[:, None, :] + (centroid[:, None, :] - V) * inv_d[:, None, None]
+    l /= np.maximum(np.linalg.norm(l, axis=2, keepdims=True), 1e-30)
+    n = tris.normals[t] * sign[:, None, None]
+    a = 2.0 * np.einsum('mkj,mkj->mk', l, n)[..., None] * n - l
+    a /= np.maximum(np.linalg.norm(a, axis=2, keepdims=True), 1e-30)
+    deviation = a - axis[:, None, :]
+    length = np.linalg.norm(deviation, axis=2, keepdims=True)
+    return deviation * np.minimum(1.0, MAX_DEVIATION / np.maximum(length, 1e-30))
 
 
 def _glossy_lobes(i, n, cos_i, E, inv_l, table, m, k):

@@ -146,7 +146,7 @@ def prepare(scene, settings: Settings) -> SceneData:
     incident = lights.incident_light(scene, cen, fn, vis_points, tris.bulge, settings.area_samples,
                                      settings.light_visibility, settings.vsm_resolution)
     light_s = time.perf_counter() - timer
-    refl = reflected_light.reflected_light(fn, sn, tri_mat, incident, table)
+    refl = reflected_light.reflected_light(tris, tri_mat, incident, table)
 
     # Triangles that send out no diffuse light are skipped by the diffuse loop.
     lit = refl.diffuse.reshape(len(tris), -1).max(axis=1) > 0
@@ -174,6 +174,8 @@ def prepare(scene, settings: Settings) -> SceneData:
     rows = (remap[refl.lobe_triangle], lobe_slot.ravel())
     amplitude[rows], axis[rows], sharpness[rows] = refl.lobe_amplitude, refl.lobe_axis, refl.lobe_sharpness
     stretch[rows], iso[rows] = refl.lobe_stretch, refl.lobe_iso
+    deviation = np.zeros((N, S, 3, 3))
+    deviation[rows] = refl.lobe_deviation
 
     timer = time.perf_counter()
     diag = _scene_diagonal(scene)
@@ -204,6 +206,8 @@ def prepare(scene, settings: Settings) -> SceneData:
     b['slot_side'] = f32(slot_keys[:, 2])
     b['slot_point'] = f32([lights.is_delta(emitters[k]) for k in slot_keys[:, 0]])
     b['lobe_iso'] = f32(iso)                                        # per triangle and slot
+    for k in range(3):
+        b[f'lobe_deviation{k}'] = f32(deviation[:, :, k].reshape(-1, 3))
     # per element (triangles, then inner nodes)
     for side, name in enumerate(('front', 'back')):
         for stat, values in zip(('', '_lo', '_hi'), radiance):

@@ -168,6 +168,16 @@ class WarpStretch:
         return v + (s - 1.0) * dr.dot(v, t) * t + (1.0 / s - 1.0) * dr.dot(v, b) * b
 
 
+def stretched_sg_log(w, axis, sharpness, stretch):
+    """log of the unit SG of `sharpness` around `axis`, stretched by `stretch` (``WarpStretch``;
+    None: isotropic), toward the unit direction w: lambda (w'.p - 1) - 3 log |M^-1 w|."""
+    if stretch is None:
+        return sharpness * (dr.dot(w, axis) - 1.0)
+    pre = stretch.pre(w)
+    length = dr.maximum(dr.norm(pre), 1e-30)
+    return sharpness * (dr.dot(pre, axis) / length - 1.0) - 3.0 * dr.log(length)
+
+
 def sg_at_angle(sharpness, angle):
     """exp(lambda (cos angle - 1)) in the cancellation-free form exp(-2 lambda sin^2(angle/2));
     angle (rad) clipped to [0, pi]."""

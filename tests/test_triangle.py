@@ -125,6 +125,11 @@ def _v3(arr):
     return mi.Vector3d(arr[:, 0], arr[:, 1], arr[:, 2])
 
 
+def _v3f(arr):
+    arr = np.ascontiguousarray(np.atleast_2d(arr), dtype=np.float32)
+    return mi.Vector3f(arr[:, 0], arr[:, 1], arr[:, 2])
+
+
 def run_S(V, p, lam, pieces=3):
     V = np.asarray(V, float)
     S = sg_triangle_integral(_v3(V[:, 0]), _v3(V[:, 1]), _v3(V[:, 2]), _v3(p),
@@ -461,3 +466,74 @@ def test_width_one_and_symbolic_loop():
     i, acc = dr.while_loop((dr.zeros(mi.UInt32, nl), dr.zeros(mi.Float64, nl)),
                            lambda i, acc: i < 8, body)
     assert np.allclose(acc.numpy(), S_ref.sum(), rtol=1e-12)
+
+
+def _curved_patch_cases(n, seed):
+    """Random small triangles of a curved mirror (vertex normals of a sphere of radius R, concave
+    or convex) lit by a point light, seen by receivers near their reflected centroid ray at 0.1
+    to 3 scene units: (vertices, vertex normals, light, receiver, sharpness) per case, only
+    those whose triangle the receiver sees within 0.3 rad of its centroid."""
+    rng = np.random.default_rng(seed)
+    cases = []
+    while len(cases) < n:
+        h = rng.uniform(0.02, 0.1)
+        R = rng.choice([-1.0, 1.0]) * np.exp(rng.uniform(np.log(0.3), np.log(3.0)))
+        phi = rng.uniform(0, 2 * np.pi) + np.array([0.0, 2.1, 4.2]) + rng.uniform(-0.3, 0.3, 3)
+        V = h * np.stack([np.cos(phi), np.sin(phi), np.zeros(3)], 1)
+        normals = _unit(np.array([[0.0, 0.0, R]]) - V) * np.sign(R)
+        light = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.5, 2.0)])
+        lam = float(np.exp(rng.uniform(np.log(10.0), np.log(3000.0))))
+        c = V.mean(0)
+        n_c = _unit(normals.mean(0))
+        i = _unit(light - c)
+        axis = 2 * (i @ n_c) * n_c - i
+        x = c + axis * np.exp(rng.uniform(np.log(0.1), np.log(3.0)))
+        x += _unit(rng.normal(size=3)) * rng.uniform(0, 1.5 / np.sqrt(lam)) * np.linalg.norm(x - c)
+        if np.arccos(np.clip(_unit(V - x) @ _unit(c - x), -1, 1)).max() < 0.3:
+            cases.append((V, normals, light, x, lam))
+    return cases
+
+
+def test_focused_triangle_against_quadrature_of_the_varying_axis():
+    """A curved mirror's lobe axis varies over each triangle (vertex normals, light direction per
+    point). one_bounce._focused warps the triangle so that the axis is fixed over it and scales
+    the SG integral by the ratio of solid angles: against a quadrature of the reflected lobe with
+    its own axis reflect(l(y), n(y)) at every point y (interpolated normal, exact light
+    direction), and against the constant centroid axis it replaces."""
+    from mitsuba_sgreflect import geometry, reflected_light
+    V, normals, light, x, lam = (np.array(a) for a in zip(*_curved_patch_cases(40, seed=3)))
+    bary = geometry.stratified_barycentrics(250 * 250)
+    truth = []
+    for Vc, nc, lc, xc, lc_lam in zip(V, normals, light, x, lam):
+        Y = bary @ Vc
+        l, n = _unit(lc - Y), _unit(bary @ nc)
+        axes = _unit(2 * np.einsum("ij,ij->i", l, n)[:, None] * n - l)
+        d = Y - xc
+        r2 = np.einsum("ij,ij->i", d, d)
+        w = d / np.sqrt(r2)[:, None]
+        area = 0.5 * np.linalg.norm(np.cross(Vc[1] - Vc[0], Vc[2] - Vc[0]))
+        g = np.exp(lc_lam * (np.einsum("ij,ij->i", -w, axes) - 1))
+        truth.append(np.sum(g * np.abs(w[:, 2]) / r2) * area / len(Y))
+    truth = np.array(truth)
+
+    tris = geometry.Triangles(V, normals, np.zeros(len(V)))
+    c = tris.centroids
+    i = _unit(light - c)
+    n_c = tris.shading_normals
+    axis = 2 * np.einsum("ij,ij->i", i, n_c)[:, None] * n_c - i
+    deviation = reflected_light.vertex_axis_deviation(tris, np.arange(len(V)), i, np.linalg.norm(light - c, axis=1),
+                                                      np.ones(len(V)), axis)
+    T = one_bounce._Reflector(a=[_v3(V[:, k] - x) for k in range(3)], centroid=None, targets=None, normal=None,
+                              w=_v3f(_unit(c - x)), cos_radius=mi.Float(0.0), height=None, off_plane=None)
+    p, sharpness = _v3f(-axis), mi.Float(lam.astype(np.float32))
+    F = one_bounce._focused(T, p, [_v3f(deviation[:, k]) for k in range(3)])
+    S_warped = mi.Float(sg_triangle_integral(*F.T.a, mi.Vector3d(p), mi.Float64(sharpness)))
+    S = F.integral(S_warped, dr.exp(sharpness * (dr.dot(F.T.w, p) - 1.0))).numpy()
+    focused = np.abs(S / truth - 1)
+    constant = np.abs(run_S(V - x[:, None], -axis, lam) / truth - 1)
+    f90, c90 = np.percentile(focused, 90), np.percentile(constant, 90)
+    print(f"relative error p50 / p90 / max: focused {np.median(focused):.4f} / {f90:.4f} / {focused.max():.4f}, "
+          f"constant axis {np.median(constant):.3f} / {c90:.3f} / {constant.max():.3f}")
+    assert np.all(np.isfinite(S))
+    assert np.median(focused) < 0.01 and f90 < 0.05 and focused.max() < 0.2    # measured 0.0064, 0.028, 0.13
+    assert c90 > 10 * f90          # what the test would see without the warp (measured 1.36)
