@@ -48,7 +48,6 @@ class IncidentLight:
     light: np.ndarray
 
 
-
 def reflecting_emitters(scene):
     """Emitters whose light can be reflected (everything but environment lights)."""
     return [e for e in scene.emitters() if not e.is_environment()]

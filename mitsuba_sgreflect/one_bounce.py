@@ -25,7 +25,7 @@ In the glossy -> diffuse term the reflector lobe's axis varies over the triangle
 normals of a curved surface, the light's direction from each vertex): the triangle is first
 warped so that the axis is fixed over it, to first order, and S_T scaled by the ratio of the
 solid angles (``_focused``; the smooth factors are taken at the point of T that omega* of the
-warped triangle stands for). This is the focusing inside a triangle that makes a caustic: on the
+warped triangle stands for, clipped into T). This is the focusing inside a triangle that makes a caustic: on the
 ring the indirect image's rel L1 against the path tracer went 0.0361 -> 0.0316 (brute force
 0.0302), against quadrature of the varying axis the median error 9 % -> 0.6 %
 (tests/test_triangle.py). The same warp of the product lobe (glossy -> glossy, the product's

@@ -120,14 +120,14 @@ def vos_numpy(V):
 # ------------------------------------------------------------------------------------------------
 # helpers
 # ------------------------------------------------------------------------------------------------
-def _v3(arr):
-    arr = np.ascontiguousarray(np.atleast_2d(arr), dtype=np.float64)
-    return mi.Vector3d(arr[:, 0], arr[:, 1], arr[:, 2])
+def _v3(arr, vector=mi.Vector3d):
+    dtype = np.float64 if vector is mi.Vector3d else np.float32
+    arr = np.ascontiguousarray(np.atleast_2d(arr), dtype=dtype)
+    return vector(arr[:, 0], arr[:, 1], arr[:, 2])
 
 
 def _v3f(arr):
-    arr = np.ascontiguousarray(np.atleast_2d(arr), dtype=np.float32)
-    return mi.Vector3f(arr[:, 0], arr[:, 1], arr[:, 2])
+    return _v3(arr, mi.Vector3f)
 
 
 def run_S(V, p, lam, pieces=3):
