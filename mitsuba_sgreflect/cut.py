@@ -48,7 +48,7 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 
-from . import sg
+from . import kernel_function, sg
 from .reflected_light import COS_EPS, outgoing_factor, shape_factor, transmission
 from .visibility import raytrace, receiver as receiver_visibility
 
@@ -328,13 +328,15 @@ def _estimate_and_error(scene, si, data, rec, e, active, visibility):
     holds for an unoccluded node), infinite where the bound is unbounded. A node whose shadow rays
     disagree is partly hidden, which the bound cannot see: its error is at least its unoccluded
     estimate, so that the cut refines it where the light it brings matters."""
-    est, lo, hi, vis, unbounded = node_estimate(scene, si, data, rec, e, active, visibility)
-    err = _mean(hi - lo)
-    err = dr.select(unbounded & (err > 0), dr.inf, err)
-    if visibility == 'raytrace':
-        err = dr.select((vis > 0) & (vis < 1), dr.maximum(err, _mean(est)), err)
-    est *= vis
-    return dr.select(dr.isfinite(est), est, 0.0), dr.select(dr.isfinite(err), err, dr.inf)
+    def node(si, rec, e, active):       # a function of its own in the kernel (``kernel_function``)
+        est, lo, hi, vis, unbounded = node_estimate(scene, si, data, rec, e, active, visibility)
+        err = _mean(hi - lo)
+        err = dr.select(unbounded & (err > 0), dr.inf, err)
+        if visibility == 'raytrace':
+            err = dr.select((vis > 0) & (vis < 1), dr.maximum(err, _mean(est)), err)
+        est *= vis
+        return dr.select(dr.isfinite(est), est, 0.0), dr.select(dr.isfinite(err), err, dr.inf)
+    return kernel_function.call(node, si, rec, e, active=active)
 
 
 def _element(scene, si, data, rec, e, active, leaf, visibility):

@@ -33,17 +33,20 @@ axis turning by its share of the reflector axis's turn) changed nothing on the r
 and made its indirect pass 54 % slower, so it is not done there. ``triangle_radiance`` evaluates one triangle: its
 diffuse terms, then a symbolic loop over its lobe slots (one per light, NDF lobe and side);
 ``indirect`` loops over the triangles outside any tree and hands the trees to ``cut``. The terms
-a scene lacks are not traced at all. Directions point away from the surface they belong to.
+a scene lacks are not traced at all. A triangle's radiance, a lobe over a triangle and a tree
+node's estimate are each a function of their own in the kernel (``kernel_function``), which
+keeps LLVM's compile time down. Directions point away from the surface they belong to.
 """
 from dataclasses import dataclass, replace
 import functools
 import math
 import operator
+from types import SimpleNamespace
 
 import drjit as dr
 import mitsuba as mi
 
-from . import cut, lobe_energy, sg, triangle
+from . import cut, kernel_function, lobe_energy, sg, triangle
 from .reflected_light import outgoing_factor, shape_factor, transmission
 from .visibility import raytrace, receiver as receiver_visibility
 
@@ -200,14 +203,19 @@ def _peak_direction(T, axis, sharpness):
     return dr.normalize(T.w * dr.cos(step) + turn * dr.sin(step))
 
 
+def _cos_to_farthest(w, vertices):
+    """Cosine of the angle between unit direction w (Vector3f) and the farthest of the vertex
+    directions (any length, any precision): the angular radius of the cone around w holding them."""
+    unit = lambda v: mi.Vector3f(v) * dr.rsqrt(dr.maximum(mi.Float(dr.squared_norm(v)), 1e-30))
+    return functools.reduce(dr.minimum, [dr.dot(w, unit(v)) for v in vertices])
+
+
 def _mapped(T, stretch):
     """Triangle T as a stretched lobe sees it: its vertices mapped by M^-1 (``sg.WarpStretch``),
     its centroid direction and angular radius (to the farthest vertex) taken anew."""
     a = [stretch.pre(ak) for ak in T.a]
     w = dr.normalize(stretch.pre(T.w))
-    unit = lambda v: mi.Vector3f(v) * dr.rsqrt(dr.maximum(mi.Float(dr.squared_norm(v)), 1e-30))
-    cos_radius = dr.minimum(dr.minimum(dr.dot(w, unit(a[0])), dr.dot(w, unit(a[1]))), dr.dot(w, unit(a[2])))
-    return replace(T, a=a, w=w, cos_radius=cos_radius)
+    return replace(T, a=a, w=w, cos_radius=_cos_to_farthest(w, a))
 
 
 #: A warped triangle (``_focused``) holding less than this fraction of the triangle's solid angle
@@ -259,9 +267,7 @@ def _focused(T, axis, deviation):
     omega = triangle.solid_angle(*T.a)
     omega_w = triangle.solid_angle(*warped)
     point = omega_w <= FOCUS_MIN_RATIO * omega
-    centre = dr.normalize(warped[0] + warped[1] + warped[2])
-    cos_radius = dr.minimum(dr.minimum(dr.dot(centre, warped[0]), dr.dot(centre, warped[1])),
-                            dr.dot(centre, warped[2]))
+    centre = mi.Vector3f(dr.normalize(warped[0] + warped[1] + warped[2]))
     volume = dr.dot(warped[0], dr.cross(warped[1], warped[2]))
 
     def back(direction):
@@ -273,9 +279,9 @@ def _focused(T, axis, deviation):
         beta = [dr.select(point, 1.0, dr.maximum(b_k, 0.0)) for b_k in beta]
         mapped = beta[0] * w[0] + beta[1] * w[1] + beta[2] * w[2]
         return mi.Vector3f(dr.select(dr.squared_norm(mapped) > 0, dr.normalize(mapped), T.w))
-    return _Focus(T=replace(T, a=warped, w=mi.Vector3f(centre), cos_radius=mi.Float(cos_radius)),
-                  omega=mi.Float(omega), jacobian=mi.Float(dr.select(point, 0.0, omega / dr.maximum(omega_w, 1e-300))),
-                  point=point, back=back)
+    return _Focus(T=replace(T, a=warped, w=centre, cos_radius=_cos_to_farthest(centre, warped)),
+                  omega=mi.Float(omega), jacobian=mi.Float(omega / dr.maximum(omega_w, 1e-300)), point=point,
+                  back=back)
 
 
 def _may_reach_stretched(T, axis, sharpness, stretch):
@@ -296,13 +302,23 @@ def _lobe_over_triangle(T, axis, sharpness, pieces, active, stretch=None):
     gradient of F(q) = int_T exp(w.q - lambda) dw at q = lambda p, by forward differences of S_T
     along the lobe's own frame (steps of 0.003 max(1, sqrt(lambda)) in q: the step's bias, from
     the second moment, was up to 6 degrees at 0.1). S_T and the three stepped integrals are one
-    symbolic loop over a single traced S_T, which runs once on the other lanes, so the kernel
-    holds one copy of the SG integral per term. Measured against quadrature: within 0.5 degrees
+    symbolic loop over a single traced S_T, which runs once on the other lanes; the whole is a
+    function of its own in the kernel (``kernel_function``), the same for every term, so the
+    kernel holds one copy of the SG integral. Measured against quadrature: within 0.5 degrees
     of the mean direction, where omega* was up to 75 degrees off (tests/test_triangle.py); at a
     caustic point near the ring's foot the model went from -16.4 % to -6.9 % of the truth
     (benchmarks/caustic_breakdown.py).
     """
-    axis, lam = mi.Vector3d(axis), mi.Float64(sharpness)      # axis: unit (0 on inactive lanes)
+    S, omega = kernel_function.call(functools.partial(_isotropic_lobe_over_triangle, pieces=pieces),
+                                    T.a, T.w, T.cos_radius, mi.Vector3d(axis), mi.Float64(sharpness), active=active)
+    omega = dr.select(active, omega, T.w)       # the call leaves 0 on the other lanes
+    return S, omega if stretch is None else dr.normalize(stretch.post(omega))
+
+
+def _isotropic_lobe_over_triangle(a, w, cos_radius, axis, lam, active, pieces):
+    """``_lobe_over_triangle`` for the isotropic lobe (axis: unit, Vector3d; lam: Float64) over
+    the triangle with vertices a (minus the receiver), centroid direction w and cos_radius."""
+    T = SimpleNamespace(a=a, w=w, cos_radius=cos_radius)
     wide_view = T.cos_radius < _COS_MEAN_DIRECTION_RADIUS
     across = mi.coordinate_system(axis)
     h = 0.003 * dr.maximum(dr.sqrt(lam), 1.0)
@@ -323,8 +339,7 @@ def _lobe_over_triangle(T, axis, sharpness, pieces, active, stretch=None):
                             labels=('k', 'S', 'm'), label='sgreflect_lobe_over_triangle')
     mean = mi.Vector3f(m)
     wide = active & (S > 0) & wide_view & (dr.squared_norm(mean) > 0)
-    omega = dr.select(wide, dr.normalize(mean), _peak_direction(T, mi.Vector3f(axis), mi.Float(sharpness)))
-    return S, omega if stretch is None else dr.normalize(stretch.post(omega))
+    return S, dr.select(wide, dr.normalize(mean), _peak_direction(T, mi.Vector3f(axis), mi.Float(lam)))
 
 
 def _sg_integral(T, axis, sharpness, pieces, active):
@@ -428,8 +443,10 @@ def indirect(scene, si, data, rec, active, pieces, visibility, cut_error, max_cu
     receiver (Float): every loose triangle exactly, then through each reflector tree a cut of
     the receiver's own (``cut.tree_radiance``; ``cuts`` may be a ``cut.CutRecord`` to keep it)
     or, with ``cuts`` a ``cut.SharedCuts``, the merge of three cuts selected elsewhere."""
-    def leaf(t, act):
-        return triangle_radiance(scene, si, data, rec, t, act, pieces, visibility)
+    def leaf(t, act):       # a function of its own in the kernel (``kernel_function``)
+        return kernel_function.call(lambda si, rec, t, active: triangle_radiance(scene, si, data, rec, t, active,
+                                                                                 pieces, visibility),
+                                    si, rec, t, active=act)
 
     def body(t, acc):
         return t + 1, acc + leaf(t, active)

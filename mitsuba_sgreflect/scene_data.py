@@ -206,8 +206,9 @@ def prepare(scene, settings: Settings) -> SceneData:
     b['slot_side'] = f32(slot_keys[:, 2])
     b['slot_point'] = f32([lights.is_delta(emitters[k]) for k in slot_keys[:, 0]])
     b['lobe_iso'] = f32(iso)                                        # per triangle and slot
-    for k in range(3):
-        b[f'lobe_deviation{k}'] = f32(deviation[:, :, k].reshape(-1, 3))
+    if effects['glossy_diffuse']:                                   # only that term focuses
+        for k in range(3):
+            b[f'lobe_deviation{k}'] = f32(deviation[:, :, k].reshape(-1, 3))
     # per element (triangles, then inner nodes)
     for side, name in enumerate(('front', 'back')):
         for stat, values in zip(('', '_lo', '_hi'), radiance):
