@@ -16,7 +16,7 @@ import mitsuba as mi
 
 mi.set_variant("llvm_ad_rgb")
 
-from mitsuba_sgreflect import one_bounce  # noqa: E402
+from mitsuba_sgreflect import one_bounce, sg  # noqa: E402
 from mitsuba_sgreflect.triangle import (  # noqa: E402
     solid_angle, vector_irradiance, sg_triangle_integral)
 
@@ -300,6 +300,31 @@ def _check(V, p, lam, rtol, pieces=3, center="auto", atol_rel_omega=1e-6):
     assert np.all(np.abs(S - ref) <= tol), (S, ref, np.abs(S - ref) / np.maximum(ref, 1e-300))
     return S, ref
 
+
+
+def test_lobe_over_triangle_on_masked_lanes():
+    """``_lobe_over_triangle`` runs as a function of its own in the kernel (``kernel_function``):
+    on its active lanes it gives what the same code inline gives, on the others S = 0 and a
+    finite unit direction (the call returns 0 there, and a stretched lobe normalises what comes
+    back: NaN pixels once)."""
+    V = np.array([[[0.3, -0.2, 2.0], [-0.25, -0.15, 2.2], [0.05, 0.35, 1.9]]] * 8) * np.linspace(0.5, 2, 8)[:, None, None]
+    cen = _unit(V.mean(1))
+    T = SimpleNamespace(a=[_v3(V[:, k]) for k in range(3)], w=_v3f(cen),
+                        cos_radius=mi.Float(np.min(np.einsum("ij,ikj->ik", cen, _unit(V)), axis=1).astype(np.float32)))
+    axis = dr.normalize(mi.Vector3f(0.1, 0.05, 1.0))
+    sharp = dr.linspace(mi.Float, 5.0, 500.0, 8)
+    stretch = sg.WarpStretch.of(axis, dr.normalize(mi.Vector3f(0.0, 1.0, 0.3)), mi.Float(0.6))
+    active = dr.arange(mi.UInt32, 8) % 2 == 0
+    S, w = one_bounce._lobe_over_triangle(T, axis, sharp, 3, active, stretch)
+    S_in, w_in = one_bounce._isotropic_lobe_over_triangle(T.a, T.w, T.cos_radius, mi.Vector3d(axis),
+                                                          mi.Float64(sharp), mi.Bool(True), pieces=3)
+    on = active.numpy()
+    assert np.allclose(S.numpy()[on], S_in.numpy()[on], rtol=1e-6) and np.all(S.numpy()[on] > 0)
+    assert np.all(S.numpy()[~on] == 0)
+    w = np.asarray(w.numpy(), np.float64).reshape(3, -1).T
+    assert np.all(np.isfinite(w)) and np.allclose(np.linalg.norm(w, axis=1), 1.0, atol=1e-5)
+    w_in = np.asarray(dr.normalize(stretch.post(w_in)).numpy(), np.float64).reshape(3, -1).T
+    assert np.allclose(w[on], w_in[on], atol=1e-6)
 
 BASE_TRI = np.array([[0.3, -0.2, 2.0], [-0.25, -0.15, 2.2], [0.05, 0.35, 1.9]])
 
