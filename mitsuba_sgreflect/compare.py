@@ -192,17 +192,21 @@ def reference(scene_path, spp, max_depth, cache_dir, params=None, pass_spp=256, 
 
 def equal_time_render(scene, integrator, target_s, pass_spp=16):
     """Render with ``integrator`` for about ``target_s`` seconds (warm): one pass of ``pass_spp``
-    (fewer when even that is too slow) is timed after compiling, then round(target / pass time)
-    passes with seeds EQUAL_TIME_SEED + i are averaged. Returns the ``Render`` of those passes."""
+    (fewer when even that is too slow) is timed after compiling, then passes with seeds
+    EQUAL_TIME_SEED + i are rendered until their total time is nearest the target (by the clock,
+    not by the first pass's time: on the ring passes ran 19 % faster than the timed one) and
+    averaged. Returns the ``Render`` of those passes."""
     for _ in range(2):
         timed_render(scene, integrator, spp=pass_spp, seed=EQUAL_TIME_SEED)   # compile
         pass_s = timed_render(scene, integrator, spp=pass_spp, seed=EQUAL_TIME_SEED)[1]
         if pass_s <= 2 * target_s or pass_spp == 1:
             break
         pass_spp = max(1, int(pass_spp * target_s / pass_s))
-    n = max(1, int(round(target_s / pass_s)))
-    img, seconds = render_passes(scene, integrator, [pass_spp] * n, EQUAL_TIME_SEED)
-    return Render(img, pass_spp * n, seconds, passes=n)
+    acc, seconds, n = 0.0, 0.0, 0
+    while n == 0 or seconds + 0.5 * seconds / n < target_s:     # one more pass brings it nearer
+        img, s = timed_render(scene, integrator, spp=pass_spp, seed=EQUAL_TIME_SEED + n)
+        acc, seconds, n = acc + img.astype(np.float64), seconds + s, n + 1
+    return Render(np.asarray(acc / n, np.float32), pass_spp * n, seconds, passes=n)
 
 
 @dataclass
