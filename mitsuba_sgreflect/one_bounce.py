@@ -302,9 +302,8 @@ def _lobe_over_triangle(T, axis, sharpness, pieces, active, stretch=None):
     gradient of F(q) = int_T exp(w.q - lambda) dw at q = lambda p, by forward differences of S_T
     along the lobe's own frame (steps of 0.003 max(1, sqrt(lambda)) in q: the step's bias, from
     the second moment, was up to 6 degrees at 0.1). S_T and the three stepped integrals are one
-    symbolic loop over a single traced S_T, which runs once on the other lanes; the whole is a
-    function of its own in the kernel (``kernel_function``), the same for every term, so the
-    kernel holds one copy of the SG integral. Measured against quadrature: within 0.5 degrees
+    symbolic loop over a single traced S_T, which runs once on the other lanes, and the whole is a
+    function of its own in the kernel (``kernel_function``). Measured against quadrature: within 0.5 degrees
     of the mean direction, where omega* was up to 75 degrees off (tests/test_triangle.py); at a
     caustic point near the ring's foot the model went from -16.4 % to -6.9 % of the truth
     (benchmarks/caustic_breakdown.py).

@@ -301,7 +301,6 @@ def _check(V, p, lam, rtol, pieces=3, center="auto", atol_rel_omega=1e-6):
     return S, ref
 
 
-
 def test_lobe_over_triangle_on_masked_lanes():
     """``_lobe_over_triangle`` runs as a function of its own in the kernel (``kernel_function``):
     on its active lanes it gives what the same code inline gives, on the others S = 0 and a
@@ -325,6 +324,7 @@ def test_lobe_over_triangle_on_masked_lanes():
     assert np.all(np.isfinite(w)) and np.allclose(np.linalg.norm(w, axis=1), 1.0, atol=1e-5)
     w_in = np.asarray(dr.normalize(stretch.post(w_in)).numpy(), np.float64).reshape(3, -1).T
     assert np.allclose(w[on], w_in[on], atol=1e-6)
+
 
 BASE_TRI = np.array([[0.3, -0.2, 2.0], [-0.25, -0.15, 2.2], [0.05, 0.35, 1.9]])
 
