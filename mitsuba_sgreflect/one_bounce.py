@@ -336,9 +336,10 @@ def _isotropic_lobe_over_triangle(a, w, cos_radius, axis, lam, active, pieces):
 
     _, S, m = dr.while_loop((mi.UInt32(0), mi.Float(0.0), mi.Vector3d(0.0)), lambda k, S, m: run(k, S), body,
                             labels=('k', 'S', 'm'), label='sgreflect_lobe_over_triangle')
-    mean = mi.Vector3f(m)
-    wide = active & (S > 0) & wide_view & (dr.squared_norm(mean) > 0)
-    return S, dr.select(wide, dr.normalize(mean), _peak_direction(T, mi.Vector3f(axis), mi.Float(lam)))
+    # normalised in Float64: for S near Float32's underflow the square of m in Float32 is
+    # subnormal, which the calling thread keeps and rsqrt turns into inf (NaN pixels once)
+    wide = active & (S > 0) & wide_view & (dr.squared_norm(m) > 0)
+    return S, dr.select(wide, mi.Vector3f(dr.normalize(m)), _peak_direction(T, mi.Vector3f(axis), mi.Float(lam)))
 
 
 def _sg_integral(T, axis, sharpness, pieces, active):

@@ -326,6 +326,31 @@ def test_lobe_over_triangle_on_masked_lanes():
     assert np.allclose(w[on], w_in[on], atol=1e-6)
 
 
+def test_mean_direction_near_float32_underflow():
+    """A lobe pointing away from a triangle seen wide, for S_T from 1e-9 down to 0: the
+    direction of the smooth factors stays a finite unit vector. On Dr.Jit's calling thread
+    (every launch without worker threads, and launches of a few lanes) Float32 keeps subnormal
+    numbers: the mean direction's square, normalised in Float32, was subnormal for S_T around
+    1e-21 and its rsqrt inf (NaN in the ring's cut at some receivers rendered alone)."""
+    V = np.array([[0.036, -0.007, 0.001], [0.024, -0.007, 0.0006], [0.024, -0.257, 0.0006]])  # next to x
+    cen = _unit(V.mean(0))
+    lam = np.geomspace(5.0, 300.0, 64)
+    n = lam.size
+    T = SimpleNamespace(a=[_v3(np.tile(V[k], (n, 1))) for k in range(3)], w=_v3f(np.tile(cen, (n, 1))),
+                        cos_radius=mi.Float(np.full(n, np.min(_unit(V) @ cen), np.float32)))
+    assert T.cos_radius.numpy()[0] < one_bounce._COS_MEAN_DIRECTION_RADIUS
+    threads = dr.thread_count()
+    dr.set_thread_count(0)
+    try:
+        S, w = one_bounce._lobe_over_triangle(T, _v3f(np.tile(-cen, (n, 1))), mi.Float(lam.astype(np.float32)), 3,
+                                              mi.Bool(True))
+        S, w = S.numpy(), np.asarray(w.numpy(), np.float64).reshape(3, -1).T
+    finally:
+        dr.set_thread_count(threads)
+    assert S.max() > 1e-9 and S.min() == 0 and np.any((S > 1e-24) & (S < 1e-19))
+    assert np.all(np.isfinite(w)) and np.allclose(np.linalg.norm(w, axis=1), 1.0, atol=1e-5)
+
+
 BASE_TRI = np.array([[0.3, -0.2, 2.0], [-0.25, -0.15, 2.2], [0.05, 0.35, 1.9]])
 
 
