@@ -55,6 +55,9 @@ from .visibility import raytrace, receiver as receiver_visibility
 #: Shadow rays per node estimate (``raytrace``): toward its grandchildren's representatives
 #: (``tree.visibility_members``).
 VISIBILITY_TARGETS = 4
+#: A node of at most this many triangles whose shadow rays are all blocked counts as hidden
+#: (``_estimate_and_error``).
+HIDDEN_NODE_LEAVES = 32
 #: Upper bound of the solid angle for a receiver inside a node's bounding sphere: large but
 #: finite, so that a zero factor next to it still gives 0 (inf x 0 would be NaN).
 OMEGA_INSIDE = 1e30
@@ -323,28 +326,44 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
     return est, lo_sum, hi_sum, vis, V.inside & active
 
 
-def _estimate_and_error(scene, si, data, rec, e, active, visibility):
+def _estimate_and_error(scene, si, data, rec, e, active, visibility, take_hidden):
     """(estimate, error): the error is the bound's width, hi - lo, averaged over RGB (the bound
     holds for an unoccluded node), infinite where the bound is unbounded. A node whose shadow rays
     disagree is partly hidden, which the bound cannot see: its error is at least its unoccluded
-    estimate, so that the cut refines it where the light it brings matters."""
+    estimate, so that the cut refines it where the light it brings matters. Where `take_hidden`
+    (Bool; false for ``cut_error`` 0, which asks for every triangle), a node of at most
+    HIDDEN_NODE_LEAVES triangles whose shadow rays are all blocked counts as hidden, as a triangle
+    does whose rays all are: 0 with no error. Without that, a receiver in the shadow of a
+    reflector's own body (estimate 0, threshold 0) refined every node it could see down to its
+    triangles to prove the 0: on the ring's far floor about 440 elements per receiver, a third of
+    all the ring's cut elements."""
     def node(si, rec, e, active):       # a function of its own in the kernel (``kernel_function``)
         est, lo, hi, vis, unbounded = node_estimate(scene, si, data, rec, e, active, visibility)
         err = _mean(hi - lo)
         err = dr.select(unbounded & (err > 0), dr.inf, err)
+        hidden = mi.Bool(False)
         if visibility == 'raytrace':
             err = dr.select((vis > 0) & (vis < 1), dr.maximum(err, _mean(est)), err)
+            hidden = (vis == 0) & dr.any(est > 0) & (_leaf_count(data.buffers, e, active) <= HIDDEN_NODE_LEAVES)
         est *= vis
-        return dr.select(dr.isfinite(est), est, 0.0), dr.select(dr.isfinite(err), err, dr.inf)
-    return kernel_function.call(node, si, rec, e, active=active)
+        return dr.select(dr.isfinite(est), est, 0.0), dr.select(dr.isfinite(err), err, dr.inf), hidden
+    est, err, hidden = kernel_function.call(node, si, rec, e, active=active)
+    return est, dr.select(hidden & take_hidden, 0.0, err)
 
 
-def _element(scene, si, data, rec, e, active, leaf, visibility):
+def _leaf_count(b, e, active):
+    """Triangles under element e (Float)."""
+    return mi.Float(dr.gather(mi.UInt32, b['elem_last_leaf'], e, active) -
+                    dr.gather(mi.UInt32, b['elem_first_leaf'], e, active) + 1)
+
+
+def _element(scene, si, data, rec, e, active, leaf, visibility, take_hidden):
     """(value, error) of element e: exact for a leaf (error 0), the node estimate otherwise."""
     N = data.n_triangles
     return dr.if_stmt((e,), active & (e < N),
                       lambda e: (leaf(e, active & (e < N)), mi.Float(0.0)),
-                      lambda e: _estimate_and_error(scene, si, data, rec, e, active & (e >= N), visibility))
+                      lambda e: _estimate_and_error(scene, si, data, rec, e, active & (e >= N), visibility,
+                                                    take_hidden))
 
 
 @dataclass
@@ -377,11 +396,13 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
     N = data.n_triangles
     lane = dr.arange(mi.UInt32, dr.width(rec.p))
 
+    take_hidden = cut_error > 0
+
     def estimate(e, act):
-        return _estimate_and_error(scene, si, data, rec, e, act, visibility)
+        return _estimate_and_error(scene, si, data, rec, e, act, visibility, take_hidden)
 
     def element(e, act):
-        return _element(scene, si, data, rec, e, act, leaf, visibility)
+        return _element(scene, si, data, rec, e, act, leaf, visibility, take_hidden)
 
     def put(e, count, act):
         """Write element e into the lane's cut record at position `count`."""
@@ -395,8 +416,7 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
                          dr.gather(mi.UInt32, b['node_left'], n, act))
 
     def leaves(e, act):
-        return mi.Float(dr.gather(mi.UInt32, b['elem_last_leaf'], e, act) -
-                        dr.gather(mi.UInt32, b['elem_first_leaf'], e, act) + 1)
+        return _leaf_count(b, e, act)
 
     def root_terms(err, n):
         """A root's part of `rest`: [claim, leaves if its error is finite, leaves if not]."""
@@ -555,7 +575,7 @@ def merged_cut_radiance(scene, si, data, rec, L, leaf, active, visibility, share
         pick_1 = ~pick_0 & (span[1] <= span[2])
         pick = dr.select(pick_0, e[0], dr.select(pick_1, e[1], e[2]))
         pick_last = dr.select(pick_0, last[0], dr.select(pick_1, last[1], last[2]))
-        v, _ = _element(scene, si, data, rec, pick, active, leaf, visibility)
+        v, _ = _element(scene, si, data, rec, pick, active, leaf, visibility, mi.Bool(False))
         ptr, e, first, last = list(ptr), list(e), list(first), list(last)
         for k in range(3):
             move = last[k] == pick_last
