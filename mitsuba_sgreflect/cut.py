@@ -331,12 +331,13 @@ def _estimate_and_error(scene, si, data, rec, e, active, visibility, take_hidden
     holds for an unoccluded node), infinite where the bound is unbounded. A node whose shadow rays
     disagree is partly hidden, which the bound cannot see: its error is at least its unoccluded
     estimate, so that the cut refines it where the light it brings matters. Where `take_hidden`
-    (Bool; false for ``cut_error`` 0, which asks for every triangle), a node of at most
-    HIDDEN_NODE_LEAVES triangles whose shadow rays are all blocked counts as hidden, as a triangle
-    does whose rays all are: 0 with no error. Without that, a receiver in the shadow of a
-    reflector's own body (estimate 0, threshold 0) refined every node it could see down to its
-    triangles to prove the 0: on the ring's far floor about 440 elements per receiver, a third of
-    all the ring's cut elements."""
+    (Bool: the receiver has found no light yet, its running estimate and so its threshold 0, and
+    ``cut_error`` > 0), a node of at most HIDDEN_NODE_LEAVES triangles whose shadow rays are all
+    blocked counts as hidden, as a triangle does whose rays all are: 0 with no error. Without
+    that, a receiver in the shadow of a reflector's own body refined every node it could see down
+    to its triangles to prove the 0 (the ring's far floor: about 440 elements per receiver).
+    Taken at any receiver, the rule lost light where a node is partly hidden: 2.4x brute force's
+    rel L1 on a ball beside a card."""
     def node(si, rec, e, active):       # a function of its own in the kernel (``kernel_function``)
         est, lo, hi, vis, unbounded = node_estimate(scene, si, data, rec, e, active, visibility)
         err = _mean(hi - lo)
@@ -396,13 +397,15 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
     N = data.n_triangles
     lane = dr.arange(mi.UInt32, dr.width(rec.p))
 
-    take_hidden = cut_error > 0
+    def nothing_yet(L_est):
+        """Where the running estimate is 0 (``_estimate_and_error``'s take_hidden)."""
+        return (cut_error > 0) & (_mean(L_est) <= 0)
 
-    def estimate(e, act):
-        return _estimate_and_error(scene, si, data, rec, e, act, visibility, take_hidden)
+    def estimate(e, act, L_est):
+        return _estimate_and_error(scene, si, data, rec, e, act, visibility, nothing_yet(L_est))
 
-    def element(e, act):
-        return _element(scene, si, data, rec, e, act, leaf, visibility, take_hidden)
+    def element(e, act, L_est):
+        return _element(scene, si, data, rec, e, act, leaf, visibility, nothing_yet(L_est))
 
     def put(e, count, act):
         """Write element e into the lane's cut record at position `count`."""
@@ -425,7 +428,7 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
 
     def roots_body(r, total, rest):
         root = dr.gather(mi.UInt32, b['roots'], r, active)
-        v, err = estimate(root, active)
+        v, err = estimate(root, active, total)
         return r + 1, total + v, [a + c for a, c in zip(rest, root_terms(err, leaves(root, active)))]
     _, L_est, rest = dr.while_loop((mi.UInt32(0), L, [mi.Float(0.0)] * 3),
                                    lambda r, *_: active & (r < n_roots), roots_body)
@@ -439,7 +442,7 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
             leaves go straight into L; returns (child, value, error) of each."""
             def body(k, c, cv, ce, L, L_est, count):
                 kid = child(e, k == 1, refine)
-                v, err = element(kid, refine)
+                v, err = element(kid, refine, L_est)
                 is_leaf = refine & (kid < N)
                 put(kid, count, is_leaf)
                 first = k == 0
@@ -454,7 +457,7 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
         def step(e, v, err, known, level, pending, second, done, L, L_est, count, deadline, floor, rest, levels):
             on = active & ~done
             need = on & ~known                      # a pending child (or the root) just reached: estimate it
-            v_new, err_new = estimate(e, need)
+            v_new, err_new = estimate(e, need, L_est)
             v, err = dr.select(need, v_new, v), dr.select(need, err_new, err)
             threshold = cut_error * _mean(L_est)
             # a root's share of the budget, against the need of the roots still to come (at least

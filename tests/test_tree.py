@@ -7,7 +7,7 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-from conftest import plane_and_panel, rough_conductor, render, relative_l1, energy_ratio
+from conftest import T, diffuse, plane_and_panel, rough_conductor, render, relative_l1, energy_ratio
 from mitsuba_sgreflect import compare, tree as reflector_tree, one_bounce, cut, indirect_pass
 
 
@@ -133,11 +133,13 @@ def test_node_radiance_and_lobes_aggregate_their_members():
             assert lobes.sharpness[e, s] <= sharp[m, s][present].max() + 1e-9
 
 
+BALL = {"type": "sphere", "center": [0.5, 0.35, 0.0], "radius": 0.35, "bsdf": rough_conductor(0.1, "ggx", "Ag")}
+
+
 def _ball_scene(res):
     """A glossy tessellated sphere (a few thousand reflector triangles) beside a glossy panel."""
     s = plane_and_panel(rough_conductor(0.2, "ggx", "Au"), res=res)
-    s["ball"] = {"type": "sphere", "center": [0.5, 0.35, 0.0], "radius": 0.35,
-                 "bsdf": rough_conductor(0.1, "ggx", "Ag")}
+    s["ball"] = BALL
     return mi.load_dict(s)
 
 
@@ -230,6 +232,32 @@ def test_tighter_knobs_never_make_the_image_worse(ball):
         assert all(b <= a * 1.05 + 1e-4 for a, b in zip(errors, errors[1:])), errors
     assert by_error[-1] < 0.5 * by_error[0]
     assert by_size[-1] < 0.5 * by_size[0]
+
+
+def test_receivers_that_see_none_of_a_tree_stop_early(monkeypatch):
+    """A black card stands between the ball and the floor's left part. A receiver that has found
+    no light yet (threshold 0) takes a small node whose shadow rays are all blocked as hidden
+    (``cut.HIDDEN_NODE_LEAVES``) instead of refining it down to its triangles: the cuts there
+    shrink, the image stays as close to brute force, and cut_error 0 still reproduces it."""
+    s = plane_and_panel(rough_conductor(0.2, "ggx", "Au"), res=16)
+    s["ball"] = BALL
+    s["card"] = {"type": "rectangle", "bsdf": diffuse(0.0),
+                 "to_world": T().translate([-0.05, 1.0, 0.0]).rotate([0, 1, 0], 90).scale([2.0, 1.0, 1])}
+    sc = mi.load_dict(s)
+    base = {"type": "sgreflect", "direct": False, "edge_spp": 1}
+    brute = render(sc, {**base, "tree_threshold": 10 ** 9}, 1)
+    assert relative_l1(render(sc, {**base, "cut_error": 0.0, "max_cut": 100000}, 1), brute) < 1e-4
+    runs = {}
+    for rule in (True, False):
+        if not rule:
+            monkeypatch.setattr(cut, "HIDDEN_NODE_LEAVES", 0)
+        integ = mi.load_dict(base)
+        runs[rule] = render(sc, integ, 1), integ.cut_size_image(sc)
+    img, sizes = runs[True]
+    dark = (brute.mean(axis=2) == 0) & (sizes > 0)
+    assert dark.sum() >= 10 and np.all(img.mean(axis=2)[dark] == 0)
+    assert sizes[dark].mean() < 0.7 * runs[False][1][dark].mean()
+    assert relative_l1(img, brute) < min(3 * 0.01, 1.1 * relative_l1(runs[False][0], brute))
 
 
 @pytest.fixture(scope="module")
