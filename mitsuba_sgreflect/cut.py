@@ -345,7 +345,8 @@ def _estimate_and_error(scene, si, data, rec, e, active, visibility, take_hidden
         hidden = mi.Bool(False)
         if visibility == 'raytrace':
             err = dr.select((vis > 0) & (vis < 1), dr.maximum(err, _mean(est)), err)
-            hidden = (vis == 0) & dr.any(est > 0) & (_leaf_count(data.buffers, e, active) <= HIDDEN_NODE_LEAVES)
+            hidden = (vis == 0) & dr.any(est > 0)
+            hidden &= _leaf_count(data.buffers, e, active & hidden) <= HIDDEN_NODE_LEAVES
         est *= vis
         return dr.select(dr.isfinite(est), est, 0.0), dr.select(dr.isfinite(err), err, dr.inf), hidden
     est, err, hidden = kernel_function.call(node, si, rec, e, active=active)
@@ -418,9 +419,6 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
         return dr.select(which, dr.gather(mi.UInt32, b['node_right'], n, act),
                          dr.gather(mi.UInt32, b['node_left'], n, act))
 
-    def leaves(e, act):
-        return _leaf_count(b, e, act)
-
     def root_terms(err, n):
         """A root's part of `rest`: [claim, leaves if its error is finite, leaves if not]."""
         bounded = dr.isfinite(err)
@@ -429,7 +427,7 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
     def roots_body(r, total, rest):
         root = dr.gather(mi.UInt32, b['roots'], r, active)
         v, err = estimate(root, active, total)
-        return r + 1, total + v, [a + c for a, c in zip(rest, root_terms(err, leaves(root, active)))]
+        return r + 1, total + v, [a + c for a, c in zip(rest, root_terms(err, _leaf_count(b, root, active)))]
     _, L_est, rest = dr.while_loop((mi.UInt32(0), L, [mi.Float(0.0)] * 3),
                                    lambda r, *_: active & (r < n_roots), roots_body)
 
@@ -463,7 +461,7 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
             # a root's share of the budget, against the need of the roots still to come (at least
             # one element each), and its floor: the threshold the room left can meet for them all
             at_root = need & (level == 0)
-            root_leaves = leaves(e, at_root)
+            root_leaves = _leaf_count(b, e, at_root)
             rest = [dr.select(at_root, a - c, a) for a, c in zip(rest, root_terms(err, root_leaves))]
             rest_need = rest[2] + dr.minimum(rest[1], rest[0] / dr.sqrt(dr.maximum(threshold, 1e-30)))
             rest_need = dr.maximum(rest_need, pending_roots)
@@ -488,7 +486,7 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
             # node's floor); the child taken first gets its share of the room, the pending one
             # inherits this node's deadline (and with it whatever the first one leaves)
             room = deadline - count
-            kid_leaves = [leaves(c, both) for c in kids]
+            kid_leaves = [_leaf_count(b, c, both) for c in kids]
             t = _raised(threshold, _need(errs[0], kid_leaves[0], threshold) + _need(errs[1], kid_leaves[1], threshold),
                         _claim(errs[0]) + _claim(errs[1]), room)
             t = dr.maximum(floor, t)
