@@ -16,8 +16,9 @@ directions toward its bounding box (axis a_b, half-angle beta_b):
   between its values at the ends of the range of n.r over the normal cone (``_NodeView.outgoing``),
   and the radiance between the members' min and max.
   The receiver's smooth factors are taken at the node (as in the paper; visibility is ignored), and
-  so is the reflector lobes' shape factor (``reflected_light.lobe_shape_factor``, of the merged
-  lobe around the node normal toward the node's centre), which scales estimate and bound alike:
+  so are the reflector lobes' shape factor (``reflected_light.lobe_shape_factor``, of the merged
+  lobe around the node normal toward the node's centre) and the receiver lobes' (``one_bounce.
+  Receiver.lobe_shape``), which scale estimate and bound alike:
   the bound holds the members up to how much their shape factors differ from the node's.
   The estimate is clamped into the bound; the node's error is hi - lo (mean over RGB). A node
   whose bounding box lies behind the receiver's tangent plane brings no light (estimate and bound
@@ -49,7 +50,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import kernel_function, sg
-from .reflected_light import COS_EPS, outgoing_factor, shape_factor, transmission
+from .reflected_light import COS_EPS, held_blend, outgoing_factor, shape_factor, transmission
 from .visibility import raytrace, receiver as receiver_visibility
 
 #: Shadow rays per node estimate (``raytrace``): toward its grandchildren's representatives
@@ -262,12 +263,15 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
                 active & dr.any(rec.diffuse > 0))
         if fx['diffuse_glossy']:
             for lam, mu, hi_k, lo_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_hi, gx_lo):
-                add(Ld * H * mu * _mask_integral(V, rec.lobe_axis, lam, rec.lobe_stretch),
-                    H * mu * lo_k * Ld_lo_omega, H_hi * mu * hi_k * Ld_hi * V.omega_hi,
+                mask = _mask_integral(V, rec.lobe_axis, lam, rec.lobe_stretch)
+                mu_r = mu * held_blend(rec.lobe_shape(V.r, lam, True), mask, lam)
+                add(Ld * H * mu_r * mask, H * mu_r * lo_k * Ld_lo_omega, H_hi * mu_r * hi_k * Ld_hi * V.omega_hi,
                     active & dr.any(rec.specular > 0) & (mu > 0))
 
     if fx['glossy_diffuse'] or fx['glossy_glossy']:
         alpha = dr.gather(mi.Float, b['reflector_alpha'], rep, active)     # one material per tree
+        # the receiver's isotropic lobes' shape factors toward the node, the same for every slot
+        shape_x = [rec.lobe_shape(V.r, lam_x, False) for lam_x in rec.lobe_sharpness] if fx['glossy_glossy'] else []
         ggx = dr.gather(mi.Float, b['reflector_ggx'], rep, active) > 0
 
         def body(s, est, lo_sum, hi_sum):
@@ -306,11 +310,11 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
                      A_lo * diffuse_w * V.cos_x_lo * gr_lo * omega_lo, A_hi * diffuse_w * V.cos_x_hi * gr_hi * omega_hi,
                      on & dr.any(rec.diffuse > 0))
             if fx['glossy_glossy']:
-                for lam_x, mu, hi_k, lo_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_hi, gx_lo):
+                for lam_x, mu, hi_k, lo_k, R_x in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_hi, gx_lo, shape_x):
                     p, lam_p, log_mu = sg.sg_product(axis, lam, rec.lobe_axis, lam_x)
                     mask = dr.exp(log_mu) * _mask_integral(V, p, lam_p)
-                    term(shape(V.r, None, mask), A * H * mu * rec.lobe_iso * mask,
-                         A_lo * H * mu * iso_lo * lo_k * gr_lo * omega_lo,
+                    shapes = shape(V.r, None, mask) * held_blend(R_x, mask, lam_x)
+                    term(shapes, A * H * mu * rec.lobe_iso * mask, A_lo * H * mu * iso_lo * lo_k * gr_lo * omega_lo,
                          A_hi * H_hi * mu * iso_hi * hi_k * gr_hi * omega_hi,
                          on & dr.any(rec.specular > 0) & (mu > 0))
             return s + 1, est + sums[0], lo_sum + sums[1], hi_sum + sums[2]

@@ -6,9 +6,10 @@ as the spherical triangle Omega_T, with omega* the direction in which the smooth
 triangles seen wider than MEAN_DIRECTION_RADIUS, the lobe's mean direction over Omega_T):
 
   diffuse -> diffuse  L_d T(n_T.r) k_d/pi T(n.omega*) T(n.o) max(0, n . Gamma_T)   (Gamma_T exact)
-  diffuse -> glossy   L_d T(n_T.r) H(omega*) S_T(p_x, lambda_x)
+  diffuse -> glossy   L_d T(n_T.r) H(omega*) R_x(omega*) S_T(p_x, lambda_x)
   glossy  -> diffuse  A O(omega*) R(omega*) k_d/pi T(n.omega*) T(n.o) max(0, n.omega*) S_T(-i_r, lambda_r)
-  glossy  -> glossy   A O(omega*) R(omega*) H(omega*) mu S_T(p, lambda),  (p, lambda, log mu) = product of the two lobes
+  glossy  -> glossy   A O(omega*) R(omega*) H(omega*) R_x(omega*) mu S_T(p, lambda),
+                      (p, lambda, log mu) = the product of the two lobes
 
 with the receiver's glossy lobes p_x = reflect(o, n), lambda_x = lambda_D / (4 n.o) (one per NDF
 lobe, ``sg.ndf_lobes``; their terms are summed), the smooth factor
@@ -16,7 +17,9 @@ H(w) = k_s mu_D c F(w.h) G1(n.w) G1(n.o) / (4 n.o) (c: ``lobe_energy``), the ref
 factor O(w) = G1(n_T.r)/(n_T.r) toward r = -w (``reflected_light.outgoing_factor``, n_T its shading
 normal at the centroid), the reflector lobe's shape factor R(w), the exact reflection of a point
 light's NDF lobe over the model lobe toward r (``reflected_light.lobe_shape_factor``; 1 for area
-lights), and S_T the SG integral over Omega_T
+lights), R_x(w) the same for each of the receiver's lobes, by reciprocity with o in the light's
+place (``Receiver.lobe_shape``), each shape factor blended toward 1 by the part of its lobe the
+triangle holds (``reflected_light.held_blend``), and S_T the SG integral over Omega_T
 (``triangle.sg_triangle_integral``, Float64). In the two terms with one warped lobe (diffuse ->
 glossy, glossy -> diffuse) the lobe is stretched as the warp stretches it (``sg.WarpStretch``:
 broader in its plane of incidence, sharper across it) and S_T is taken over the mapped triangle;
@@ -47,7 +50,7 @@ import drjit as dr
 import mitsuba as mi
 
 from . import cut, kernel_function, lobe_energy, sg, triangle
-from .reflected_light import outgoing_factor, shape_factor, transmission
+from .reflected_light import held_blend, lobe_shape_factor, outgoing_factor, shape_factor, transmission
 from .visibility import raytrace, receiver as receiver_visibility
 
 COS_EPS = 1e-4
@@ -59,6 +62,7 @@ class Receiver:
 
     lobe_sharpness, lobe_amplitude: one entry per NDF lobe (``sg.ndf_lobes``, ``sg.NDF_LOBES``),
     all around lobe_axis, stretched by lobe_stretch; an amplitude of 0 marks an unused lobe.
+    lobe_correction: the stretched lobes' energy correction c (``lobe_energy``; in the amplitudes);
     lobe_iso: the amplitudes' factor where the lobes are used isotropic (c_iso / c)."""
     p: mi.Point3f
     n: mi.Vector3f
@@ -75,6 +79,7 @@ class Receiver:
     lobe_sharpness: list
     lobe_amplitude: list
     lobe_stretch: sg.WarpStretch
+    lobe_correction: mi.Float
     lobe_iso: mi.Float
 
     def smith_g1(self, cos_theta):
@@ -95,6 +100,15 @@ class Receiver:
         G = self.smith_g1(dr.maximum(cos_w, COS_EPS)) * self.smith_g1(self.cos_o)
         H = self.specular * F * (G / (4.0 * dr.maximum(self.cos_o, COS_EPS)))
         return dr.select(cos_w > 0, H, 0.0)
+
+    def lobe_shape(self, w, sharpness, stretched):
+        """Shape factor of the lobe of `sharpness` toward w: the exact warped NDF lobe over the
+        model's (``reflected_light.lobe_shape_factor``; by reciprocity o takes the light's place),
+        for the stretched lobe or, `stretched` False, the isotropic one of the glossy -> glossy
+        product. The warp is exact only near the lobe's axis: seen low, a GGX 0.5 floor's lobes
+        were 2-4x too dark 40-75 degrees of half vector off it."""
+        c = self.lobe_correction if stretched else self.lobe_correction * self.lobe_iso
+        return lobe_shape_factor(w, self.lobe_axis, self.n, sharpness, self.lobe_stretch if stretched else None, c)
 
 
 def receiver(si, buffers, active):
@@ -119,6 +133,7 @@ def receiver(si, buffers, active):
                     alpha=alpha, ggx=ggx, eta=g3('eta'), k=g3('k'), diffuse_eta=g1('diffuse_eta'),
                     lobe_axis=axis, lobe_sharpness=lams, lobe_amplitude=mus,
                     lobe_stretch=sg.WarpStretch.of(axis, n, dr.sqrt(dr.clip(cos_o, sg.STRETCH_MIN_COS, 1.0))),
+                    lobe_correction=correction,
                     lobe_iso=lobe_energy.correction(alpha, cos_o, ggx, False) / correction), \
         active & (cos_o > 0)
 
@@ -384,7 +399,7 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
             T_x = _mapped(T, rec.lobe_stretch)
             for lam, mu, on_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, dg):
                 S, w = _lobe_over_triangle(T_x, rec.lobe_axis, lam, pieces, on_k & (seen > 0), rec.lobe_stretch)
-                term += rec.glossy_factor(w) * (mu * S)
+                term += rec.glossy_factor(w) * held_blend(rec.lobe_shape(w, lam, True), S, lam) * (mu * S)
         L += Ld * term * dr.maximum(seen, 0.0)
 
     if fx['glossy_diffuse'] or fx['glossy_glossy']:
@@ -430,8 +445,8 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
                                                      mi.Vector3d(rec.lobe_axis), mi.Float64(lam_x))
                     S, w = _lobe_over_triangle(T, p, lam_p, pieces, on_k & (seen > 0))
                     weight = mi.Float(dr.exp(log_mu))
-                    term += rec.glossy_factor(w) * (mu * rec.lobe_iso * iso * toward(w) * shape(w, None, S * weight)
-                                                    * S * weight)
+                    term += rec.glossy_factor(w) * held_blend(rec.lobe_shape(w, lam_x, False), S * weight, lam_x) \
+                        * (mu * rec.lobe_iso * iso * toward(w) * shape(w, None, S * weight) * S * weight)
             return s + 1, seen, acc + A * term * dr.maximum(seen, 0.0)
         _, _, L = dr.while_loop((mi.UInt32(0), seen, L), lambda s, seen, acc: on & (s < data.n_slots), body,
                                 labels=('s', 'seen', 'L'), label='sgreflect_lobe_slots')

@@ -131,14 +131,21 @@ def shape_factor(b, s, active, axis, normal, sharpness, alpha, ggx):
     convolution with an SG light."""
     point = dr.gather(mi.Float, b['slot_point'], s, active) > 0
     cos_i = dr.dot(normal, -axis)
-    total = sg.sg_sphere_integral(sharpness)
 
     def factor(w, stretch, held):
         c = lobe_energy.correction(alpha, cos_i, ggx, stretch is not None)
-        part = dr.clip(held / dr.maximum(total, 1e-30), 0.0, 1.0)
         R = lobe_shape_factor(-w, -axis, normal, sharpness, stretch, c)
-        return dr.select(point, R + (1.0 - R) * part, 1.0)
+        return dr.select(point, held_blend(R, held, sharpness), 1.0)
     return factor
+
+
+def held_blend(R, held, sharpness):
+    """A lobe's shape factor R blended toward 1 by the part of the lobe a reflector holds:
+    R (1 - part) + part, part = held / (the integral over the sphere of the unit lobe of
+    `sharpness`), clipped to [0, 1]. Where the reflector holds the whole lobe, the lobe's energy
+    correction is right and R would undo it (``shape_factor``)."""
+    part = dr.clip(held / dr.maximum(sg.sg_sphere_integral(sharpness), 1e-30), 0.0, 1.0)
+    return R + (1.0 - R) * part
 
 
 def reflected_light(tris, tri_material, incident, table):

@@ -89,19 +89,35 @@ def _floor_before_wall(alpha):
     })
 
 
-def test_rough_metal_floor_seen_low_and_lit_at_grazing():
-    """A rough GGX floor (alpha 0.5) seen at ~65 degrees from its normal reflects a diffuse wall
-    (diffuse -> glossy), and lit at 73 degrees reflects a directional light onto it (glossy ->
-    diffuse): the warped lobes' anisotropy matters there (sg.WarpStretch), in the leaves and in the
-    tree's node estimates. Measured: energy 1.30 / relative L1 0.30 with isotropic lobes, 1.09 / 0.11
-    with isotropic node estimates, 1.02 / 0.05 with both stretched, 1.00 / 0.06 with the lobe shape
-    factor too (reflected_light.lobe_shape_factor)."""
-    scene = _floor_before_wall(0.5)
+def _pixels_on(scene, shape_id):
+    """Bool (H, W): the pixel centres that see the shape `shape_id` first."""
+    shape = mi.ShapePtr(next(s for s in scene.shapes() if s.id() == shape_id))
+    return indirect_pass.pixel_centres(lambda ray: dr.select(scene.ray_intersect(ray).shape == shape, 1.0, 0.0),
+                                       scene.sensors()[0]) > 0
+
+
+@pytest.mark.parametrize("alpha", [0.3, 0.5])
+def test_rough_metal_floor_seen_low_and_lit_at_grazing(alpha):
+    """A rough GGX floor seen at ~65 degrees from its normal reflects a diffuse wall (diffuse ->
+    glossy), and lit at 73 degrees reflects a directional light onto it (glossy -> diffuse): the
+    warped lobes' anisotropy matters there (sg.WarpStretch), in the leaves and in the tree's node
+    estimates. Measured at alpha 0.5 (whole image, energy / relative L1): 1.30 / 0.30 with
+    isotropic lobes, 1.09 / 0.11 with isotropic node estimates, 1.02 / 0.05 with both stretched,
+    1.00 / 0.06 with the reflector lobes' shape factor (reflected_light.lobe_shape_factor).
+    The floor's own pixels get the diffuse -> glossy term alone, the wall seen up to 75 degrees
+    of half vector off the floor lobes' axis, where the warped lobes were 2-4x too dark; without
+    the receiver lobes' shape factor (one_bounce.Receiver.lobe_shape) the floor was 1.019 / 0.059
+    at alpha 0.5 and 1.101 / 0.115 at alpha 0.3, with it 0.994 / 0.037 and 0.999 / 0.032."""
+    scene = _floor_before_wall(alpha)
     ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
     ref = indirect_reference(scene, spp=1024, passes=2)
     e, l1 = energy_ratio(ours, ref), relative_l1(ours, ref)
-    print(f"energy ratio {e:.3f}, relative L1 {l1:.3f}")
+    floor = _pixels_on(scene, "floor") & (ref.mean(axis=-1) > 0)
+    e_floor, l1_floor = energy_ratio(ours[floor], ref[floor]), relative_l1(ours[floor], ref[floor])
+    print(f"energy ratio {e:.3f}, relative L1 {l1:.3f}; floor {e_floor:.3f}, {l1_floor:.3f}")
     assert abs(e - 1) < 0.06 and l1 < 0.09
+    assert floor.sum() > 200
+    assert abs(e_floor - 1) < 0.04 and l1_floor < 0.05
 
 
 def test_glossy_floor_lit_at_grazing_lights_the_wall_right():
@@ -112,9 +128,7 @@ def test_glossy_floor_lit_at_grazing_lights_the_wall_right():
     scene = _floor_before_wall(0.25)
     ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
     ref = indirect_reference(scene, spp=1024, passes=2)
-    wall = mi.ShapePtr(next(s for s in scene.shapes() if s.id() == "wall"))
-    on_wall = indirect_pass.pixel_centres(lambda ray: dr.select(scene.ray_intersect(ray).shape == wall, 1.0, 0.0),
-                                          scene.sensors()[0]) > 0
+    on_wall = _pixels_on(scene, "wall")
     e, l1 = energy_ratio(ours[on_wall], ref[on_wall]), relative_l1(ours[on_wall], ref[on_wall])
     print(f"wall: energy ratio {e:.3f}, relative L1 {l1:.3f}")
     assert on_wall.sum() > 100
