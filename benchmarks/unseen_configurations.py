@@ -14,7 +14,6 @@ import argparse
 import logging
 import time
 
-import drjit as dr
 import numpy as np
 import mitsuba as mi
 
@@ -108,13 +107,6 @@ def indirect_reference(scene, spp, seed=1000):
     return 0.5 * (halves[0] + halves[1]), 0.5 * compare.relative_l1(halves[0], halves[1])
 
 
-def shape_mask(scene, shape_id):
-    """(h, w) bool: pixels whose centre sees the shape named shape_id first."""
-    target = mi.ShapePtr(next(s for s in scene.shapes() if s.id() == shape_id))
-    return indirect_pass.pixel_centres(lambda ray: dr.select(scene.ray_intersect(ray).shape == target, 1.0, 0.0),
-                                       scene.sensors()[0]) > 0
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--res", type=int, default=24)
@@ -137,7 +129,7 @@ def main():
         assert np.all(np.isfinite(ours)) and ours.min() >= 0, f"{name}: non-finite or negative pixels"
         row = f"| {name} | {compare.energy_ratio(ours, ref):.3f} | {compare.relative_l1(ours, ref):.3f} | {noise:.3f} |"
         if part:
-            m = shape_mask(scene, part)
+            m = indirect_pass.shape_mask(scene, part)
             row += f" {compare.energy_ratio(ours[m], ref[m]):.3f} | {compare.relative_l1(ours[m], ref[m]):.3f} |"
         else:
             row += " | |"

@@ -53,6 +53,13 @@ def pixel_centres(value_fn, sensor):
     return np.asarray(value_fn(ray).numpy(), np.float64).reshape(h, w)
 
 
+def shape_mask(scene, shape_id):
+    """(h, w) bool: the pixels whose centre sees the shape with id `shape_id` first (first sensor)."""
+    target = mi.ShapePtr(next(s for s in scene.shapes() if s.id() == shape_id))
+    return pixel_centres(lambda ray: dr.select(scene.ray_intersect(ray).shape == target, 1.0, 0.0),
+                         scene.sensors()[0]) > 0
+
+
 def edge_pixels(shape, normal):
     """(h, w) bool: pixels whose 4-neighbourhood holds another shape id or a crease."""
     edge = np.zeros(shape.shape, bool)

@@ -89,13 +89,6 @@ def _floor_before_wall(alpha):
     })
 
 
-def _pixels_on(scene, shape_id):
-    """Bool (H, W): the pixel centres that see the shape `shape_id` first."""
-    shape = mi.ShapePtr(next(s for s in scene.shapes() if s.id() == shape_id))
-    return indirect_pass.pixel_centres(lambda ray: dr.select(scene.ray_intersect(ray).shape == shape, 1.0, 0.0),
-                                       scene.sensors()[0]) > 0
-
-
 @pytest.mark.parametrize("alpha", [0.3, 0.5])
 def test_rough_metal_floor_seen_low_and_lit_at_grazing(alpha):
     """A rough GGX floor seen at ~65 degrees from its normal reflects a diffuse wall (diffuse ->
@@ -112,7 +105,7 @@ def test_rough_metal_floor_seen_low_and_lit_at_grazing(alpha):
     ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
     ref = indirect_reference(scene, spp=1024, passes=2)
     e, l1 = energy_ratio(ours, ref), relative_l1(ours, ref)
-    floor = _pixels_on(scene, "floor") & (ref.mean(axis=-1) > 0)
+    floor = indirect_pass.shape_mask(scene, "floor") & (ref.mean(axis=-1) > 0)
     e_floor, l1_floor = energy_ratio(ours[floor], ref[floor]), relative_l1(ours[floor], ref[floor])
     print(f"energy ratio {e:.3f}, relative L1 {l1:.3f}; floor {e_floor:.3f}, {l1_floor:.3f}")
     assert abs(e - 1) < 0.06 and l1 < 0.09
@@ -128,7 +121,7 @@ def test_glossy_floor_lit_at_grazing_lights_the_wall_right():
     scene = _floor_before_wall(0.25)
     ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
     ref = indirect_reference(scene, spp=1024, passes=2)
-    on_wall = _pixels_on(scene, "wall")
+    on_wall = indirect_pass.shape_mask(scene, "wall")
     e, l1 = energy_ratio(ours[on_wall], ref[on_wall]), relative_l1(ours[on_wall], ref[on_wall])
     print(f"wall: energy ratio {e:.3f}, relative L1 {l1:.3f}")
     assert on_wall.sum() > 100
