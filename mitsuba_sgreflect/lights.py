@@ -24,6 +24,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
+from . import scene_order
 from .visibility import plan, raytrace, vsm
 
 
@@ -49,8 +50,9 @@ class IncidentLight:
 
 
 def reflecting_emitters(scene):
-    """Emitters whose light can be reflected (everything but environment lights)."""
-    return [e for e in scene.emitters() if not e.is_environment()]
+    """Emitters whose light can be reflected (everything but environment lights), in
+    ``scene_order``."""
+    return [e for e in scene_order.emitters(scene) if not e.is_environment()]
 
 
 def is_delta(emitter):

@@ -20,7 +20,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from . import geometry, lights, materials, reflected_light, tree as reflector_tree
+from . import geometry, lights, materials, reflected_light, scene_order, tree as reflector_tree
 from .device_arrays import to_device
 from .visibility import ism, plan
 
@@ -88,7 +88,7 @@ def _warn_once(seen, msg):
 
 def prepare(scene, settings: Settings) -> SceneData:
     warned = set()
-    shapes = list(scene.shapes())
+    shapes = scene_order.shapes(scene)
 
     # 1. Materials, one per distinct BSDF.
     mats, keys, shape_mat = [], {}, []

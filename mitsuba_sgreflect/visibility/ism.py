@@ -27,7 +27,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from .. import geometry
+from .. import geometry, scene_order
 from ..device_arrays import to_device
 
 log = logging.getLogger("sgreflect")
@@ -67,7 +67,7 @@ class SurfaceSampler:
 
     def __init__(self, scene, diagonal):
         tris = []
-        for shape in scene.shapes():
+        for shape in scene_order.shapes(scene):
             try:
                 tris.append(geometry.shape_triangles(shape))
             except ValueError as e:
