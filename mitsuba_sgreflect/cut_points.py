@@ -64,16 +64,24 @@ class Grid:
         return np.stack([np.where(lower, c00, c11), c10, c01], axis=1)
 
 
+def same_surface(shape, normal, position, other_shape, other_normal, other_position, crease_cos):
+    """(n,) bool: the points (shape id, normal, position each, (n,) / (n, 3)) and the others lie
+    on one smooth piece of surface: same shape (not the background, 0xFFFFFFFF), normals within
+    crease_cos (cosine), each other point near the point's tangent plane (no depth step)."""
+    d = other_position - position
+    return ((shape != 0xFFFFFFFF) & (other_shape == shape)
+            & (np.einsum('ij,ij->i', other_normal, normal) >= crease_cos)
+            & (np.abs(np.einsum('ij,ij->i', d, normal)) <= PLANE_TOL * np.linalg.norm(d, axis=1)))
+
+
 def usable(corner_ids, shape, normal, position, corner_shape, corner_normal, corner_position, crease_cos):
     """(n,) bool: the pixels (shape id, normal, position each) whose three corners may share their
-    cut: same shape, normals within crease_cos (cosine) of the pixel's, near its tangent plane."""
-    ok = shape != 0xFFFFFFFF
+    cut: all three on the pixel's own piece of surface (``same_surface``)."""
+    ok = np.ones(len(shape), bool)
     for k in range(3):
         c = corner_ids[:, k]
-        d = corner_position[c] - position
-        ok &= corner_shape[c] == shape
-        ok &= np.einsum('ij,ij->i', corner_normal[c], normal) >= crease_cos
-        ok &= np.abs(np.einsum('ij,ij->i', d, normal)) <= PLANE_TOL * np.linalg.norm(d, axis=1)
+        ok &= same_surface(shape, normal, position, corner_shape[c], corner_normal[c], corner_position[c],
+                           crease_cos)
     return ok
 
 

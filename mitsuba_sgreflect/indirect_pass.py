@@ -3,15 +3,17 @@
 The SG one-bounce light is smooth over a surface and costs a loop over every reflector per
 sample, so sampling every pixel as often as Mitsuba's Monte Carlo direct pass would waste most
 of the work. Instead each pixel is shaded once at its centre; pixels whose 4-neighbours see
-another shape, a crease (normals apart by more than ~25 degrees) or the background are shaded
-again on a k x k grid of sub-pixel positions (k^2 = ``edge_spp``) and averaged, the box-filtered
-value of the pixel. Camera rays come from the sensor itself (``Sensor.sample_ray``), positions
-relative to the film's crop window as in Mitsuba's own pipeline.
+another shape, a crease (normals apart by more than ~25 degrees) or the background get the mean
+of a k x k grid of sub-pixel samples (k^2 = ``edge_spp``), the box-filtered value of the pixel.
+A sub-sample only finds its first hit; its light is interpolated from the shaded pixel centres
+around it on the same piece of surface, and it is shaded itself only where there is none (a
+feature thinner than a pixel). Camera rays come from the sensor itself (``Sensor.sample_ray``),
+positions relative to the film's crop window as in Mitsuba's own pipeline.
 
 With ``cut_spacing`` > 1 (``SharedCutPass``) the pixel centres are shaded in three wavefronts:
 the cut points select their cuts and keep them, the pixels whose grid triangle lies on their own
 surface merge their corners' cuts, and the rest select their own (``cut_points``). The edge
-samples always select their own.
+sub-samples that are shaded select their own.
 """
 from dataclasses import dataclass
 import logging
@@ -25,6 +27,11 @@ from .device_arrays import to_device
 
 #: Neighbouring pixels whose normals differ by more than this (cosine) mark a crease.
 CREASE_COS = 0.9
+#: An edge sub-sample takes light from a pixel centre at most this many pixel footprints away
+#: (``_edge_values``; a footprint is a pixel's width across the line of sight at the sub-sample's
+#: depth). The quad's centres lie within 1.24 px of a 4 x 4 grid's sub-samples; a surface seen
+#: at a grazing angle spreads a pixel over more of itself, and there the sub-sample is shaded.
+BORROW_REACH = 1.5
 
 log = logging.getLogger("sgreflect")
 
@@ -35,14 +42,33 @@ def _rays(sensor, px, py, size):
     return sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
 
 
+def _footprint(sensor, px, py, size, points):
+    """(n,) width of a pixel across the line of sight at `points` (n, 3), the first hits of the
+    rays through film positions (px, py): the distance there between those rays and the rays
+    one pixel to the right."""
+    ray, _ = _rays(sensor, px, py, size)
+    side, _ = _rays(sensor, px + 1.0, py, size)
+    o, d = (np.asarray(v.numpy(), np.float64).reshape(3, -1).T for v in (ray.o, ray.d))
+    o1, d1 = (np.asarray(v.numpy(), np.float64).reshape(3, -1).T for v in (side.o, side.d))
+    t = np.einsum('ij,ij->i', points - o, d)
+    return np.linalg.norm((o1 - o) + t[:, None] * (d1 - d), axis=1)
+
+
 def _shade(shade_fn, sensor, px, py, size, cuts=None):
-    """Shade rays through film positions (px, py) in pixels: (radiance (n, 3), shape id, normal)."""
+    """Radiance (n, 3) of rays through film positions (px, py) in pixels."""
     ray, weight = _rays(sensor, px, py, size)
-    L, shape, normal = shade_fn(ray, cuts)
-    L = L * weight
-    dr.eval(L, shape, normal)
-    return (np.asarray(L.numpy(), np.float64).reshape(3, -1).T, np.asarray(shape.numpy()),
-            np.asarray(normal.numpy(), np.float64).reshape(3, -1).T)
+    L = shade_fn(ray, cuts) * weight
+    dr.eval(L)
+    return np.asarray(L.numpy(), np.float64).reshape(3, -1).T
+
+
+def _surfaces(surface_fn, sensor, px, py, size):
+    """(shape id (n,), normal (n, 3), position (n, 3)) of the first hits through film positions (px, py)."""
+    ray, _ = _rays(sensor, px, py, size)
+    sid, n, p = surface_fn(ray)
+    dr.eval(sid, n, p)
+    return (np.asarray(sid.numpy()),
+            *(np.asarray(v.numpy(), np.float64).reshape(3, -1).T for v in (n, p)))
 
 
 def pixel_centres(value_fn, sensor):
@@ -61,44 +87,43 @@ def shape_mask(scene, shape_id):
 
 
 def edge_pixels(shape, normal):
-    """(h, w) bool: pixels whose 4-neighbourhood holds another shape id or a crease."""
+    """(h, w) bool: pixels whose 4-neighbourhood holds another shape id (the background,
+    0xFFFFFFFF, included) or a crease."""
     edge = np.zeros(shape.shape, bool)
     for axis in (0, 1):
         a = [slice(None)] * 2
         b = [slice(None)] * 2
         a[axis], b[axis] = slice(1, None), slice(None, -1)
         a, b = tuple(a), tuple(b)
-        diff = (shape[a] != shape[b]) | (np.einsum('...j,...j->...', normal[a], normal[b]) < CREASE_COS)
+        crease = (shape[a] != 0xFFFFFFFF) & (np.einsum('...j,...j->...', normal[a], normal[b]) < CREASE_COS)
+        diff = (shape[a] != shape[b]) | crease
         edge[a] |= diff
         edge[b] |= diff
     return edge
 
 
-def render(shade_fn, sensor, edge_spp, shared=None):
+def render(shade_fn, surface_fn, sensor, edge_spp, shared=None):
     """The indirect image (h, w, 3) as numpy float32; non-finite pixels are reported and set to 0.
 
-    shade_fn(ray, cuts) -> (Color3f radiance, UInt32 shape id, Vector3f normal) for a wavefront
-    of rays, cuts being None (each ray selects its own cut), a ``cut.CutRecord`` or a
-    ``cut.SharedCuts`` (see ``one_bounce.indirect``). shared: None, or a ``SharedCutPass`` that
+    shade_fn(ray, cuts) -> Color3f radiance for a wavefront of rays, cuts being None (each ray
+    selects its own cut), a ``cut.CutRecord`` or a ``cut.SharedCuts`` (see ``one_bounce.indirect``);
+    surface_fn(ray) -> (UInt32 shape id, Vector3f normal, Point3f position) of the first hits
+    (0xFFFFFFFF, zeros where a ray hits nothing). shared: None, or a ``SharedCutPass`` that
     selects cuts only at cut points and merges them at the pixels between (``cut_points``).
     """
     w, h = (int(v) for v in sensor.film().crop_size())
-    y, x = np.mgrid[0:h, 0:w]
+    y, x = (a.ravel() for a in np.mgrid[0:h, 0:w])
+    sid, n, p = _surfaces(surface_fn, sensor, x + 0.5, y + 0.5, (w, h))
     if shared is None or min(w, h) < 2:       # a grid needs two cut points per axis
-        L, sid, n = _shade(shade_fn, sensor, x.ravel() + 0.5, y.ravel() + 0.5, (w, h))
-        img = L.reshape(h, w, 3)
+        L = _shade(shade_fn, sensor, x + 0.5, y + 0.5, (w, h))
     else:
-        img, sid, n = shared.render(shade_fn, sensor)
+        L = shared.render(shade_fn, sensor, sid, n, p)
+    centres = (L.reshape(h, w, 3), sid.reshape(h, w), n.reshape(h, w, 3), p.reshape(h, w, 3))
+    img = centres[0].copy()
     k = int(round(np.sqrt(max(edge_spp, 1))))
-    edge = edge_pixels(sid.reshape(h, w), n.reshape(h, w, 3))
+    edge = edge_pixels(centres[1], centres[2])
     if k > 1 and edge.any():
-        ey, ex = np.nonzero(edge)
-        g = (np.arange(k) + 0.5) / k
-        oy, ox = (a.ravel() for a in np.meshgrid(g, g, indexing='ij'))
-        px = (ex[:, None] + ox[None, :]).ravel()
-        py = (ey[:, None] + oy[None, :]).ravel()
-        Ls, _, _ = _shade(shade_fn, sensor, px, py, (w, h))
-        img[ey, ex] = Ls.reshape(len(ex), k * k, 3).mean(axis=1)
+        img[edge] = _edge_values(shade_fn, surface_fn, sensor, centres, edge, k)
     bad = ~np.isfinite(img).all(axis=2)
     if bad.any():
         log.warning("sgreflect: the one-bounce light of %d of %d pixels is not finite and is set to 0 "
@@ -107,36 +132,70 @@ def render(shade_fn, sensor, edge_spp, shared=None):
     return img.astype(np.float32)
 
 
+def _edge_values(shade_fn, surface_fn, sensor, centres, edge, k):
+    """(m, 3): the box-filtered light of the m `edge` pixels, the mean of k x k sub-samples each.
+
+    A sub-sample's light is the bilinear interpolation of the four pixel centres around it, over
+    those on its own piece of surface (``cut_points.same_surface``; the weights renormalised): the
+    light is smooth over a surface and the centres are shaded already, so what a silhouette pixel
+    needs is the share of each surface, which the sub-samples' first hits give. Centres further
+    than BORROW_REACH pixel footprints from the sub-sample do not count (a surface seen at a
+    grazing angle, where one pixel spans much of it: the ceiling of a box at its crease with the
+    back wall got 1.5x its light). A sub-sample with no such centre around it (a feature thinner
+    than a pixel, a grazing surface) is shaded itself.
+    centres: (light (h, w, 3), shape id (h, w), normal (h, w, 3), position (h, w, 3)) at the
+    pixel centres."""
+    light, sid, n, p = centres
+    h, w = sid.shape
+    ey, ex = np.nonzero(edge)
+    g = (np.arange(k) + 0.5) / k
+    oy, ox = (a.ravel() for a in np.meshgrid(g, g, indexing='ij'))
+    px, py = (ex[:, None] + ox[None, :]).ravel(), (ey[:, None] + oy[None, :]).ravel()
+    s_sid, s_n, s_p = _surfaces(surface_fn, sensor, px, py, (w, h))
+    reach = BORROW_REACH * _footprint(sensor, px, py, (w, h), s_p)
+    x0, y0 = np.floor(px - 0.5).astype(np.int64), np.floor(py - 0.5).astype(np.int64)
+    fx, fy = px - 0.5 - x0, py - 0.5 - y0
+    value, weight = np.zeros((len(px), 3)), np.zeros(len(px))
+    for dx in (0, 1):
+        for dy in (0, 1):
+            cx, cy = np.clip(x0 + dx, 0, w - 1), np.clip(y0 + dy, 0, h - 1)
+            wgt = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy)
+            near = np.linalg.norm(p[cy, cx] - s_p, axis=1) <= reach
+            wgt = wgt * near * cut_points.same_surface(s_sid, s_n, s_p, sid[cy, cx], n[cy, cx], p[cy, cx],
+                                                       CREASE_COS)
+            value += wgt[:, None] * light[cy, cx]
+            weight += wgt
+    held = weight > 0
+    value[held] /= weight[held, None]
+    lone = ~held & (s_sid != 0xFFFFFFFF)
+    if lone.any():
+        value[lone] = _shade(shade_fn, sensor, px[lone], py[lone], (w, h))
+    return value.reshape(len(ex), k * k, 3).mean(axis=1)
+
+
 @dataclass
 class SharedCutPass:
     """Pixel centres shaded with cuts selected every ``spacing`` pixels (``cut_points``).
 
-    surface_fn(ray) -> (UInt32 shape id, Vector3f normal, Point3f position) of the first hits;
     cap: the largest cut a receiver can select (elements); leaf_first: ``tree.leaf_spans``'s first."""
-    surface_fn: object
     spacing: int
     cap: int
     leaf_first: np.ndarray
 
-    def render(self, shade_fn, sensor):
-        """(image (h, w, 3), shape id (h w,), normal (h w, 3)) at the pixel centres."""
+    def render(self, shade_fn, sensor, sid, n, p):
+        """Light (h w, 3) at the pixel centres, row by row, whose first hits have shape ids sid
+        (h w,), normals n and positions p (h w, 3)."""
         w, h = (int(v) for v in sensor.film().crop_size())
         size = (w, h)
         grid = cut_points.Grid.over(w, h, self.spacing)
         y, x = (a.ravel() for a in np.mgrid[0:h, 0:w])
-        ray, _ = _rays(sensor, x + 0.5, y + 0.5, size)
-        sid, n, p = self.surface_fn(ray)
-        dr.eval(sid, n, p)
-        sid = np.asarray(sid.numpy())
-        n, p = (np.asarray(v.numpy(), np.float64).reshape(3, -1).T for v in (n, p))
         img = np.zeros((h * w, 3))
 
         # The cut points select their cuts and keep them.
         gx, gy = grid.points()
         record = cut.CutRecord(dr.zeros(mi.UInt32, grid.size * self.cap), dr.zeros(mi.UInt32, grid.size),
                                self.cap)
-        L, _, _ = _shade(shade_fn, sensor, gx + 0.5, gy + 0.5, size, record)
-        img[gy * w + gx] = L
+        img[gy * w + gx] = _shade(shade_fn, sensor, gx + 0.5, gy + 0.5, size, record)
         dr.eval(record.ids, record.size)
         ids = np.asarray(record.ids.numpy(), np.int64).reshape(grid.size, self.cap)
         counts = np.minimum(np.asarray(record.size.numpy(), np.int64), self.cap)
@@ -152,8 +211,8 @@ class SharedCutPass:
             shared = cut.SharedCuts(to_device(mi.UInt32, ids, np.uint32), to_device(mi.UInt32, counts, np.uint32),
                                     self.cap, [to_device(mi.UInt32, corners[share, k], np.uint32) for k in range(3)])
             q = rest[share]
-            img[q], _, _ = _shade(shade_fn, sensor, x[q] + 0.5, y[q] + 0.5, size, shared)
+            img[q] = _shade(shade_fn, sensor, x[q] + 0.5, y[q] + 0.5, size, shared)
         own = rest[~share]
         if len(own):
-            img[own], _, _ = _shade(shade_fn, sensor, x[own] + 0.5, y[own] + 0.5, size)
-        return img.reshape(h, w, 3), sid, n
+            img[own] = _shade(shade_fn, sensor, x[own] + 0.5, y[own] + 0.5, size)
+        return img

@@ -157,8 +157,10 @@ def make_integrator_class():
              reflector triangle. (Default: 16)
          * - edge_spp
            - |int|
-           - The indirect light is shaded once at each pixel centre, and with this many samples
-             (a k x k grid) in pixels on silhouettes and creases. (Default: 16)
+           - The indirect light is shaded once at each pixel centre; a pixel on a silhouette or
+             crease is the mean of this many sub-samples (a k x k grid), each taking the light of
+             the pixel centres around it on its own surface (shaded itself where there is none).
+             (Default: 16)
          * - max_triangles
            - |int|
            - Cap on the reflector triangles after subdivision. (Default: 5000)
@@ -223,8 +225,9 @@ def make_integrator_class():
                     self._indirect_in_sample = True
             if single:
                 return img
-            ind = indirect_pass.render(lambda ray, cuts: self._shade_indirect(scene, ray, cuts=cuts)[:3],
-                                       sensor, self.opts["edge_spp"], self._shared_cut_pass(scene))
+            ind = indirect_pass.render(lambda ray, cuts: self._shade_indirect(scene, ray, cuts=cuts)[0],
+                                       lambda ray: self._surface(scene, ray), sensor, self.opts["edge_spp"],
+                                       self._shared_cut_pass())
             if img is None:
                 return mi.TensorXf(ind)
             channels = img.shape[2]
@@ -232,18 +235,20 @@ def make_integrator_class():
             full[..., :3] = ind                 # film channels beyond RGB (alpha, ...) get nothing
             return img + mi.TensorXf(full)
 
-        def _shared_cut_pass(self, scene):
+        def _shared_cut_pass(self):
             """The pixel pass with cuts every ``cut_spacing`` pixels, or None (a cut per pixel)."""
             if self.opts["cut_spacing"] == 1 or not self.data.n_roots:
                 return None
-
-            def surface(ray):
-                si = scene.ray_intersect(ray)
-                valid = si.is_valid()
-                return (dr.select(valid, dr.reinterpret_array(mi.UInt32, si.shape), 0xFFFFFFFF),
-                        dr.select(valid, si.n, 0.0), dr.select(valid, si.p, 0.0))
             cap = max(self.opts["max_cut"], self.data.n_roots) + 1
-            return indirect_pass.SharedCutPass(surface, self.opts["cut_spacing"], cap, self.data.leaf_first)
+            return indirect_pass.SharedCutPass(self.opts["cut_spacing"], cap, self.data.leaf_first)
+
+        @staticmethod
+        def _surface(scene, ray):
+            """Shape id (0xFFFFFFFF: none), normal and position of each ray's first hit."""
+            si = scene.ray_intersect(ray)
+            valid = si.is_valid()
+            return (dr.select(valid, dr.reinterpret_array(mi.UInt32, si.shape), 0xFFFFFFFF),
+                    dr.select(valid, si.n, 0.0), dr.select(valid, si.p, 0.0))
 
         def _shade_indirect(self, scene, ray, active=True, cuts=None):
             """Indirect radiance, shape id, normal, validity of the first hit of each ray, and the

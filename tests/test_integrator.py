@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import mitsuba as mi
 
-from mitsuba_sgreflect import geometry, indirect_pass, scene_data
+from mitsuba_sgreflect import geometry, indirect_pass, scene_data, scene_order
 from conftest import (T, diffuse, energy_ratio, indirect_reference, plane_and_panel, relative_l1,
                       render, rough_conductor, sensor)
 
@@ -295,6 +295,24 @@ def test_scene_scale_does_not_matter(scale):
     assert relative_l1(other, base) < 0.02
 
 
+def test_image_does_not_depend_on_the_order_shapes_and_lights_are_declared_in():
+    """Mitsuba loads a scene's objects in parallel, so their order changes between processes;
+    the pre-render step sorts them (``scene_order``). Declared in opposite orders, a scene with
+    three reflectors in trees and two lights gives the same order and the same image, bit for bit."""
+    d = plane_and_panel(rough_conductor(0.2), res=16)
+    d["ball"] = {"type": "sphere", "center": [0.7, 0.3, 0.0], "radius": 0.3, "bsdf": diffuse([0.3, 0.5, 0.7])}
+    d["light_2"] = {"type": "point", "position": [-1.0, 1.5, 1.0], "intensity": {"type": "rgb", "value": 3.0}}
+    reverse = {"type": "scene", **{k: v for k, v in reversed(list(d.items())) if k != "type"}}
+    scenes = [mi.load_dict(d), mi.load_dict(reverse)]
+    orders = [[s.id() for s in scene_order.shapes(sc)] for sc in scenes]
+    assert orders[0] == orders[1]
+    lights = [[e.id() for e in scene_order.emitters(sc)] for sc in scenes]
+    assert lights[0] == lights[1]
+    integ = {"type": "sgreflect", "direct": False, "tree_threshold": 2, "edge_spp": 4}
+    images = [render(sc, integ, spp=1) for sc in scenes]
+    assert images[0].max() > 0 and np.array_equal(images[0], images[1])
+
+
 def test_repeated_renders_keep_the_scene_spp():
     d = plane_and_panel(rough_conductor(0.2), res=16)
     d["sensor"]["sampler"]["sample_count"] = 32
@@ -313,6 +331,53 @@ def test_edge_supersampling_reduces_silhouette_error():
            for k in (1, 16)}
     print(f"indirect relative L1: edge_spp=1 {err[1]:.3f}, edge_spp=16 {err[16]:.3f}")
     assert err[16] < 0.9 * err[1]
+
+
+@pytest.mark.parametrize("tilt", [0.0, 10.0])
+def test_edge_pixels_take_each_surfaces_share_shading_only_what_no_centre_sees(tilt):
+    """The indirect pass over made-up surfaces on an 8x4 orthographic film, by film x (pixels):
+    A (x < 2.3, light 1 + x), B (light 5) with a strip C (2.56 <= x < 2.7, light 20) that no
+    pixel centre sees, and the background from x = 6. Each edge pixel must be its 4x4 sub-samples'
+    mean light, A's taken from the centres around them (off by at most one pixel's slope where
+    only one A centre is near), C's shaded. Only C's sub-samples are shaded besides the centres,
+    and background pixels next to background are no edges. With B tilted away (z = 10 x, seen at
+    a grazing angle: a pixel spans 10 footprints of it), B's sub-samples far from its centres are
+    shaded too."""
+    sensor = mi.load_dict({"type": "orthographic",
+                           "film": {"type": "hdrfilm", "width": 8, "height": 4, "rfilter": {"type": "box"}}})
+    film_x = lambda ray: (1.0 - ray.o.x) * 4.0                 # the orthographic film spans x in [1, -1]
+    rays = {"shaded": 0, "surfaces": 0}
+    U = mi.UInt32
+
+    def surface(ray):
+        x, width = film_x(ray), dr.width(ray.o.x)
+        rays["surfaces"] += width
+        on_c = (x >= 2.56) & (x < 2.7)
+        sid = dr.select(x < 2.3, U(1), dr.select(on_c, U(3), dr.select(x < 6.0, U(2), U(0xFFFFFFFF))))
+        tilted = sid == 2
+        n = dr.select(tilted, dr.normalize(mi.Vector3f(-tilt, 0, 1)), mi.Vector3f(0, 0, 1))
+        p = mi.Point3f(ray.o.x, ray.o.y, dr.select(tilted, tilt * ray.o.x, 0.0))
+        hit = sid != 0xFFFFFFFF
+        return sid, dr.select(hit, n, 0.0), dr.select(hit, p, 0.0)
+
+    def light(x):
+        return dr.select(x < 2.3, 1.0 + x, dr.select((x >= 2.56) & (x < 2.7), 20.0, dr.select(x < 6.0, 5.0, 0.0)))
+
+    def shade(ray, cuts):
+        rays["shaded"] += dr.width(ray.o.x)
+        return mi.Color3f(light(film_x(ray)))
+    img = indirect_pass.render(shade, surface, sensor, edge_spp=16)[..., 0]
+    sub = np.array([i + (np.arange(4) + 0.5) / 4 for i in range(8)])          # sub-sample x per pixel
+    truth = np.asarray(light(mi.Float(sub.ravel())).numpy()).reshape(8, 4).mean(axis=1)
+    assert np.allclose(img, img[0])                                        # nothing depends on y
+    assert np.allclose(img[0, [0, 3, 4, 5, 6, 7]], [1.5, 5, 5, 5, 0, 0], atol=1e-6)
+    assert np.all(np.abs(img[0, [1, 2]] - truth[[1, 2]]) <= 0.25)        # one column of 4, one pixel's slope
+    assert abs(img[0, 2] - 5.0) > 2.5                                      # the strip's light is in
+    # C's column; tilted, also B's sub-samples more than 1.5 footprints (0.375 px of x at this
+    # slope) from both B centres around them: x = 2.875, 5.125, 5.875
+    shaded_per_row = 4 if tilt == 0 else 4 + 3 * 4
+    assert rays["shaded"] == 32 + 4 * shaded_per_row
+    assert rays["surfaces"] == 32 + 4 * 4 * 16                            # edge pixels 1, 2, 5, 6 per row
 
 
 @contextlib.contextmanager
@@ -345,11 +410,13 @@ def test_non_finite_indirect_light_is_reported_and_set_to_zero():
     sensor = mi.load_dict({"type": "perspective", "film": {"type": "hdrfilm", "width": 6, "height": 4}})
 
     def shade(ray, cuts):
+        return dr.select(ray.d.x > 0, mi.Color3f(dr.nan, 1.0, dr.inf), mi.Color3f(2.0))
+
+    def surface(ray):
         width = dr.width(ray.d.x)
-        L = dr.select(ray.d.x > 0, mi.Color3f(dr.nan, 1.0, dr.inf), mi.Color3f(2.0))
-        return L, dr.zeros(mi.UInt32, width), dr.zeros(mi.Vector3f, width) + mi.Vector3f(0, 0, 1)
+        return dr.zeros(mi.UInt32, width), dr.zeros(mi.Vector3f, width) + mi.Vector3f(0, 0, 1), ray.o + ray.d
     with _sgreflect_log() as records:
-        img = indirect_pass.render(shade, sensor, edge_spp=1)
+        img = indirect_pass.render(shade, surface, sensor, edge_spp=1)
     bad = (img == 0).all(axis=2)
     assert np.isfinite(img).all() and bad.sum() == 12
     assert np.allclose(img[~bad], 2.0, rtol=1e-5)
