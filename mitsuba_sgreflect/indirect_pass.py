@@ -32,6 +32,10 @@ CREASE_COS = 0.9
 #: depth). The quad's centres lie within 1.24 px of a 4 x 4 grid's sub-samples; a surface seen
 #: at a grazing angle spreads a pixel over more of itself, and there the sub-sample is shaded.
 BORROW_REACH = 1.5
+#: ... and whose normal is within this (cosine, about 8 degrees) of its own: the light on a glossy
+#: curved surface changes with the normal (at 24 x 24 a cylinder's rel L1 0.166 -> 0.208 when the
+#: crease's 25 degrees were allowed).
+BORROW_COS = 0.99
 
 log = logging.getLogger("sgreflect")
 
@@ -139,10 +143,11 @@ def _edge_values(shade_fn, surface_fn, sensor, centres, edge, k):
     those on its own piece of surface (``cut_points.same_surface``; the weights renormalised): the
     light is smooth over a surface and the centres are shaded already, so what a silhouette pixel
     needs is the share of each surface, which the sub-samples' first hits give. Centres further
-    than BORROW_REACH pixel footprints from the sub-sample do not count (a surface seen at a
-    grazing angle, where one pixel spans much of it: the ceiling of a box at its crease with the
-    back wall got 1.5x its light). A sub-sample with no such centre around it (a feature thinner
-    than a pixel, a grazing surface) is shaded itself.
+    than BORROW_REACH pixel footprints from the sub-sample, or whose normals are further from its
+    own than BORROW_COS, do not count (a surface seen at a grazing angle, where one pixel spans
+    much of it: the ceiling of a box at its crease with the back wall got 1.5x its light; a
+    curved glossy surface). A sub-sample with no such centre around it (a feature thinner than a
+    pixel, a grazing or strongly curved surface) is shaded itself.
     centres: (light (h, w, 3), shape id (h, w), normal (h, w, 3), position (h, w, 3)) at the
     pixel centres."""
     light, sid, n, p = centres
@@ -162,7 +167,7 @@ def _edge_values(shade_fn, surface_fn, sensor, centres, edge, k):
             wgt = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy)
             near = np.linalg.norm(p[cy, cx] - s_p, axis=1) <= reach
             wgt = wgt * near * cut_points.same_surface(s_sid, s_n, s_p, sid[cy, cx], n[cy, cx], p[cy, cx],
-                                                       CREASE_COS)
+                                                       BORROW_COS)
             value += wgt[:, None] * light[cy, cx]
             weight += wgt
     held = weight > 0
