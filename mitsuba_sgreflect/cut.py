@@ -36,8 +36,12 @@ sibling's need, else a part in proportion to its need, and the sibling gets what
 one left. Where the room cannot meet the threshold, the threshold both children are refined to
 is raised to the one the room can meet (``_raised``), so that a lower ``cut_error`` than the
 budget allows changes little (measured, ``benchmarks/cut_knobs.py``: on the Cornell box
-cut_error 0.002 -> 0.0005 is 2.6 % worse against brute force; a split in proportion to the
-needs alone made it 13 % better but the default cut 45 % slower). Roots share the budget the
+cut_error 0.002 -> 0.0005 was 2.6 % worse against brute force, 17 % at 24 x 24 with the trees
+in ``scene_order``'s order, a strict xfail in the tests; a split in proportion to the needs
+alone made it 13 % better but the default cut 45 % slower). Where the bounds are loose near the
+receiver every subtree's need is its leaf count, the split gives each slightly less than that,
+and nodes are accepted at the bottom while budget goes unused elsewhere (the ring's floor by its
+foot: 259 of 1000 elements, an 8-leaf node 9x too bright accepted). Roots share the budget the
 same way, in their order. (A single budget for the whole traversal was spent on the first
 subtrees when the threshold asked for more than it held, and the rest accepted near the root: a
 lower ``cut_error`` gave a worse image.)

@@ -7,7 +7,8 @@ another shape, a crease (normals apart by more than ~25 degrees) or the backgrou
 of a k x k grid of sub-pixel samples (k^2 = ``edge_spp``), the box-filtered value of the pixel.
 A sub-sample only finds its first hit; its light is interpolated from the shaded pixel centres
 around it on the same piece of surface, and it is shaded itself only where there is none (a
-feature thinner than a pixel). Camera rays come from the sensor itself (``Sensor.sample_ray``),
+feature thinner than a pixel, a surface seen at a grazing angle or strongly curved; see
+``_edge_values``). Camera rays come from the sensor itself (``Sensor.sample_ray``),
 positions relative to the film's crop window as in Mitsuba's own pipeline.
 
 With ``cut_spacing`` > 1 (``SharedCutPass``) the pixel centres are shaded in three wavefronts:
