@@ -6,9 +6,11 @@ of the work. Instead each pixel is shaded once at its centre; pixels whose 4-nei
 another shape, a crease (normals apart by more than ~25 degrees) or the background get the mean
 of a k x k grid of sub-pixel samples (k^2 = ``edge_spp``), the box-filtered value of the pixel.
 A sub-sample only finds its first hit; its light is interpolated from the shaded pixel centres
-around it on the same piece of surface, and it is shaded itself only where there is none (a
-feature thinner than a pixel, a surface seen at a grazing angle or strongly curved; see
-``_edge_values``). Camera rays come from the sensor itself (``Sensor.sample_ray``),
+around it on the same piece of surface, and only where there is none (a feature thinner than a
+pixel, a surface seen at a grazing angle or strongly curved) is it shaded, one per cell of a
+4 x 4 grid over the pixel (``_edge_values``). So the sub-samples mostly measure each surface's
+share of the pixel: at 16 of them the indirect image of the seminar's sharp triangle had 1.7x
+the rel MSE it has at 64, nearly all of it on the triangle's outline. Camera rays come from the sensor itself (``Sensor.sample_ray``),
 positions relative to the film's crop window as in Mitsuba's own pipeline.
 
 With ``cut_spacing`` > 1 (``SharedCutPass``) the pixel centres are shaded in three wavefronts:
@@ -37,6 +39,11 @@ BORROW_REACH = 1.5
 #: curved surface changes with the normal (at 24 x 24 a cylinder's rel L1 0.166 -> 0.208 when the
 #: crease's 25 degrees were allowed).
 BORROW_COS = 0.99
+#: The sub-samples of an edge pixel that no centre lights are shaded on at most this many per
+#: axis: each cell of a SHADED_PER_AXIS^2 grid over the pixel shades one on each surface, and
+#: the others there copy it. The rest of ``edge_spp`` only measures the surfaces' shares, which
+#: is what a silhouette pixel needs most (``_edge_values``).
+SHADED_PER_AXIS = 4
 
 log = logging.getLogger("sgreflect")
 
@@ -147,8 +154,11 @@ def _edge_values(shade_fn, surface_fn, sensor, centres, edge, k):
     than BORROW_REACH pixel footprints from the sub-sample, or whose normals are further from its
     own than BORROW_COS, do not count (a surface seen at a grazing angle, where one pixel spans
     much of it: the ceiling of a box at its crease with the back wall got 1.5x its light; a
-    curved glossy surface). A sub-sample with no such centre around it (a feature thinner than a
-    pixel, a grazing or strongly curved surface) is shaded itself.
+    curved glossy surface). The sub-samples with no such centre around them (a feature thinner
+    than a pixel, a grazing or strongly curved surface) are shaded, one in each cell of a
+    SHADED_PER_AXIS^2 grid over the pixel and on each surface there; the others in the cell copy
+    it (with 8 x 8 sub-samples the Cornell box's indirect pass took 48 s shading each of them,
+    26 s so, at the same error).
     centres: (light (h, w, 3), shape id (h, w), normal (h, w, 3), position (h, w, 3)) at the
     pixel centres."""
     light, sid, n, p = centres
@@ -173,9 +183,20 @@ def _edge_values(shade_fn, surface_fn, sensor, centres, edge, k):
             weight += wgt
     held = weight > 0
     value[held] /= weight[held, None]
-    lone = ~held & (s_sid != 0xFFFFFFFF)
-    if lone.any():
-        value[lone] = _shade(shade_fn, sensor, px[lone], py[lone], (w, h))
+    lone = np.nonzero(~held & (s_sid != 0xFFFFFFFF))[0]
+    if len(lone):
+        # one shaded sub-sample per cell of a SHADED_PER_AXIS grid over the pixel, on each surface
+        j = lone % (k * k)
+        c = min(k, SHADED_PER_AXIS)
+        cell = (lone // (k * k)) * c * c + (j // k * c // k) * c + (j % k * c // k)
+        _, first, group = np.unique(cell, return_index=True, return_inverse=True)
+        rep = lone[first][group]
+        own = (rep == lone) | ~cut_points.same_surface(s_sid[lone], s_n[lone], s_p[lone], s_sid[rep], s_n[rep],
+                                                       s_p[rep], BORROW_COS)
+        shaded = lone[own]
+        value[shaded] = _shade(shade_fn, sensor, px[shaded], py[shaded], (w, h))
+        copy = lone[~own]
+        value[copy] = value[rep[~own]]
     return value.reshape(len(ex), k * k, 3).mean(axis=1)
 
 

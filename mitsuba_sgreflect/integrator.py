@@ -29,7 +29,7 @@ PROPERTIES = {
     "ism_resolution": (int, 64, lambda v: v >= 4 and v & (v - 1) == 0, "must be a power of two >= 4"),
     "effects": (str, "auto", None, ""),
     "area_samples": (int, 16, lambda v: v >= 1, "must be >= 1"),
-    "edge_spp": (int, 16, lambda v: v >= 1, "must be >= 1"),
+    "edge_spp": (int, 64, lambda v: v >= 1, "must be >= 1"),
     "max_triangles": (int, 5000, lambda v: v >= 1, "must be >= 1"),
 }
 
@@ -159,8 +159,8 @@ def make_integrator_class():
            - |int|
            - The indirect light is shaded once at each pixel centre; a pixel on a silhouette or
              crease is the mean of this many sub-samples (a k x k grid), each taking the light of
-             the pixel centres around it on its own surface (shaded itself where there is none).
-             (Default: 16)
+             the pixel centres around it on its own surface. Where there is none, at most 4 x 4 of
+             them are shaded and the others copy the one shaded in their cell. (Default: 64)
          * - max_triangles
            - |int|
            - Cap on the reflector triangles after subdivision. (Default: 5000)

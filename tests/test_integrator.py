@@ -128,6 +128,57 @@ def test_glossy_floor_lit_at_grazing_lights_the_wall_right():
     assert abs(e - 1) < 0.06 and l1 < 0.12
 
 
+def _floor_light_at(scene, si, grid=2000):
+    """Quadrature (Float64 sums over a grid of floor points) of the light the receivers `si` (one
+    per lane, glossy) get from the diffuse floor (y = 0, |x|, |z| <= 3, reflectance 0.6) lit by
+    the scene's point light: Mitsuba's BSDF times the floor's radiance, shadow rays both ways."""
+    light = mi.traverse(scene.emitters()[0])
+    lp = mi.Point3f(*map(float, np.array(light["position"]).ravel()))
+    intensity = float(np.array(light["intensity.value"]).ravel()[0])
+    g = ((np.arange(grid) + 0.5) / grid * 6.0 - 3.0).astype(np.float32)
+    X, Z = (mi.Float(a.ravel()) for a in np.meshgrid(g, g))
+    y = mi.Point3f(X, 0.0, Z)
+    to_light = lp - y
+    d_l = dr.norm(to_light)
+    lit = ~scene.ray_test(mi.Ray3f(mi.Ray3f(y + mi.Vector3f(0, 1e-4, 0), to_light / d_l), d_l * (1 - 1e-4)))
+    radiance = dr.select(lit, 0.6 / np.pi * intensity * dr.maximum(to_light.y / d_l, 0.0) / d_l ** 2, 0.0)
+    out = []
+    for i in range(dr.width(si)):
+        rec = dr.gather(mi.SurfaceInteraction3f, si, dr.full(mi.UInt32, i, dr.width(y)))
+        d = y - rec.p
+        dist = dr.norm(d)
+        w = d / dist
+        seen = ~scene.ray_test(mi.Ray3f(mi.Ray3f(rec.p + rec.n * 1e-4, w), dist * (1 - 1e-3)))
+        f = rec.bsdf().eval(mi.BSDFContext(), rec, rec.to_local(w))
+        weight = dr.select(seen, radiance * dr.maximum(-w.y, 0.0) / dist ** 2 * (6.0 / grid) ** 2, 0.0)
+        out.append([float(dr.sum(mi.Float64(c * weight))[0]) for c in (f.x, f.y, f.z)])
+    return np.array(out)
+
+
+def test_a_sharp_mirror_shows_the_floor_it_reflects_as_quadrature_does():
+    """A GGX 0.05 panel standing on a point-lit diffuse floor, from 0.1 to 1.0 above its foot:
+    the diffuse -> glossy light at each receiver against quadrature over the floor (Mitsuba's
+    BSDF, the floor's radiance at each point, shadow rays). The receiver's lobe sees a patch of
+    the floor smaller than one of its triangles, whose radiance the model takes at its centroid,
+    and three SG lobes stand for GGX's long-tailed NDF. Measured: -0.5 % to +1.1 %, +0.6 % on
+    average (the fit's core holds a little more than GGX's, whose tail reaches past the floor)."""
+    scene = mi.load_dict(plane_and_panel(rough_conductor(0.05, "ggx")))
+    integ = mi.load_dict({"type": "sgreflect", "direct": False, "effects": "diffuse_glossy"})
+    camera = np.array([0.0, 3.0, 4.0])
+    targets = np.array([[0.1, h, -0.8] for h in np.linspace(0.1, 1.0, 16)])
+    d = targets - camera
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    rays = mi.Ray3f(mi.Point3f(*(mi.Float(np.full(len(d), c, np.float32)) for c in camera)),
+                    mi.Vector3f(*(mi.Float(c.astype(np.float32)) for c in d.T)))
+    integ.prepare(scene)
+    model = np.array(integ._shade_indirect(scene, rays)[0]).reshape(3, -1).T
+    truth = _floor_light_at(scene, scene.ray_intersect(rays))
+    ratio = model.mean(axis=1) / truth.mean(axis=1)
+    print("model / quadrature:", np.round(ratio, 4))
+    assert np.all(truth > 0)
+    assert np.all(np.abs(ratio - 1) < 0.015) and abs(ratio.mean() - 1) < 0.01
+
+
 def test_registration_follows_variant():
     assert "SGReflectIntegrator" in str(mi.load_dict({"type": "sgreflect"}))
     mi.set_variant("scalar_rgb")
@@ -333,16 +384,18 @@ def test_edge_supersampling_reduces_silhouette_error():
     assert err[16] < 0.9 * err[1]
 
 
-@pytest.mark.parametrize("tilt", [0.0, 10.0])
-def test_edge_pixels_take_each_surfaces_share_shading_only_what_no_centre_sees(tilt):
+@pytest.mark.parametrize("tilt, spp", [(0.0, 16), (10.0, 16), (0.0, 64)])
+def test_edge_pixels_take_each_surfaces_share_shading_only_what_no_centre_sees(tilt, spp):
     """The indirect pass over made-up surfaces on an 8x4 orthographic film, by film x (pixels):
     A (x < 2.3, light 1 + x), B (light 5) with a strip C (2.56 <= x < 2.7, light 20) that no
-    pixel centre sees, and the background from x = 6. Each edge pixel must be its 4x4 sub-samples'
-    mean light, A's taken from the centres around them (off by at most one pixel's slope where
-    only one A centre is near), C's shaded. Only C's sub-samples are shaded besides the centres,
-    and background pixels next to background are no edges. With B tilted away (z = 10 x, seen at
-    a grazing angle: a pixel spans 10 footprints of it), B's sub-samples far from its centres are
-    shaded too."""
+    pixel centre sees, and the background from x = 6. Each edge pixel must be its k x k
+    sub-samples' mean light (k^2 = spp), A's taken from the centres around them (off by at most
+    one pixel's slope where only one A centre is near), C's shaded. Only C's sub-samples are
+    shaded besides the centres, at most 4 x 4 per pixel (with 8 x 8, C's two columns of
+    sub-samples lie in one column of the 4 x 4 cells: 4 shaded per pixel row, the others copy
+    them), and background pixels next to background are no edges. With B tilted away (z = 10 x,
+    seen at a grazing angle: a pixel spans 10 footprints of it), B's sub-samples far from its
+    centres are shaded too."""
     sensor = mi.load_dict({"type": "orthographic",
                            "film": {"type": "hdrfilm", "width": 8, "height": 4, "rfilter": {"type": "box"}}})
     film_x = lambda ray: (1.0 - ray.o.x) * 4.0                 # the orthographic film spans x in [1, -1]
@@ -366,18 +419,19 @@ def test_edge_pixels_take_each_surfaces_share_shading_only_what_no_centre_sees(t
     def shade(ray, cuts):
         rays["shaded"] += dr.width(ray.o.x)
         return mi.Color3f(light(film_x(ray)))
-    img = indirect_pass.render(shade, surface, sensor, edge_spp=16)[..., 0]
-    sub = np.array([i + (np.arange(4) + 0.5) / 4 for i in range(8)])          # sub-sample x per pixel
-    truth = np.asarray(light(mi.Float(sub.ravel())).numpy()).reshape(8, 4).mean(axis=1)
+    img = indirect_pass.render(shade, surface, sensor, edge_spp=spp)[..., 0]
+    k = int(round(spp ** 0.5))
+    sub = np.array([i + (np.arange(k) + 0.5) / k for i in range(8)])          # sub-sample x per pixel
+    truth = np.asarray(light(mi.Float(sub.ravel())).numpy()).reshape(8, k).mean(axis=1)
     assert np.allclose(img, img[0])                                        # nothing depends on y
     assert np.allclose(img[0, [0, 3, 4, 5, 6, 7]], [1.5, 5, 5, 5, 0, 0], atol=1e-6)
-    assert np.all(np.abs(img[0, [1, 2]] - truth[[1, 2]]) <= 0.25)        # one column of 4, one pixel's slope
+    assert np.all(np.abs(img[0, [1, 2]] - truth[[1, 2]]) <= 0.25)        # one column of k, one pixel's slope
     assert abs(img[0, 2] - 5.0) > 2.5                                      # the strip's light is in
-    # C's column; tilted, also B's sub-samples more than 1.5 footprints (0.375 px of x at this
-    # slope) from both B centres around them: x = 2.875, 5.125, 5.875
+    # C's column of cells; tilted, also B's sub-samples more than 1.5 footprints (0.375 px of x
+    # at this slope) from both B centres around them: x = 2.875, 5.125, 5.875
     shaded_per_row = 4 if tilt == 0 else 4 + 3 * 4
     assert rays["shaded"] == 32 + 4 * shaded_per_row
-    assert rays["surfaces"] == 32 + 4 * 4 * 16                            # edge pixels 1, 2, 5, 6 per row
+    assert rays["surfaces"] == 32 + 4 * 4 * spp                           # edge pixels 1, 2, 5, 6 per row
 
 
 @contextlib.contextmanager
