@@ -10,8 +10,9 @@ around it on the same piece of surface, and only where there is none (a feature 
 pixel, a surface seen at a grazing angle or strongly curved) is it shaded, one per cell of a
 4 x 4 grid over the pixel (``_edge_values``). So the sub-samples mostly measure each surface's
 share of the pixel: at 16 of them the indirect image of the seminar's sharp triangle had 1.7x
-the rel MSE it has at 64, nearly all of it on the triangle's outline. Camera rays come from the sensor itself (``Sensor.sample_ray``),
-positions relative to the film's crop window as in Mitsuba's own pipeline.
+the rel MSE it has at 64, nearly all of it on the triangle's outline. Camera rays come from the
+sensor itself (``Sensor.sample_ray``), positions relative to the film's crop window as in
+Mitsuba's own pipeline.
 
 With ``cut_spacing`` > 1 (``SharedCutPass``) the pixel centres are shaded in three wavefronts:
 the cut points select their cuts and keep them, the pixels whose grid triangle lies on their own
