@@ -124,7 +124,8 @@ def _oriented_like(shape, tri, N):
     h = np.linalg.norm(tri[:, 1] - tri[:, 0], axis=1) + np.linalg.norm(tri[:, 2] - tri[:, 0], axis=1)
     vec = lambda a: mi.Vector3f(*(to_device(mi.Float, a[:, k]) for k in range(3)))
     # (o, d, maxt): Ray3f's three-argument form takes a time, not a maxt
-    ray = mi.Ray3f(mi.Ray3f(mi.Point3f(vec(facets.centroids + h[:, None] * fn)), vec(-fn)), to_device(mi.Float, 2.0 * h))
+    ray = mi.Ray3f(mi.Ray3f(mi.Point3f(vec(facets.centroids + h[:, None] * fn)), vec(-fn)),
+                   to_device(mi.Float, 2.0 * h))
     si = shape.ray_intersect(ray)
     m = np.asarray(si.n.numpy(), np.float64).reshape(3, -1).T
     hit = np.asarray(si.is_valid().numpy(), bool)

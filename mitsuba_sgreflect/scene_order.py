@@ -10,8 +10,8 @@ the objects are (id, plugin, bounding box, size; for emitters also where their l
 seen from the scene's centre) makes the order a property of the scene.
 """
 import numpy as np
-
-from . import lights
+import drjit as dr
+import mitsuba as mi
 
 
 def _bbox_key(bbox):
@@ -28,11 +28,13 @@ def emitters(scene):
     """``scene.emitters()`` sorted by id, plugin name, the bounding box of an area light's shape,
     and the position and direction of a light sample (sample value (0.5, 0.5)) taken from the
     scene's centre."""
-    centre = np.array([0.5 * (float(a) + float(b)) for a, b in zip(scene.bbox().min, scene.bbox().max)])
+    it = dr.zeros(mi.Interaction3f, 1)
+    it.p = mi.Point3f(*(0.5 * (float(a) + float(b)) for a, b in zip(scene.bbox().min, scene.bbox().max)))
+    it.n = mi.Normal3f(0.0, 0.0, 1.0)
 
     def key(e):
         shape = e.get_shape()
-        ds, _ = lights.sample_emitter(e, centre[None, :], np.array([[0.0, 0.0, 1.0]]), np.array([[0.5, 0.5]]))
+        ds, _ = e.sample_direction(it, mi.Point2f(0.5, 0.5))
         where = tuple(float(np.asarray(v)[0]) for v in (*ds.p, *ds.d))
         return (e.id(), e.class_name(), _bbox_key(shape.bbox()) if shape is not None else (),
                 tuple(0.0 if not np.isfinite(v) else v for v in where))
