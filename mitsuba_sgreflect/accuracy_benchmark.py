@@ -12,9 +12,9 @@ For every scene (``scenes/*.xml`` unless named):
   relative L1 of the indirect part likewise (``ref_noise_ind_rel_l1``, Gaussian: sqrt(2/pi) sigma).
   It is cached beside the reference as ``<scene>_md3_spp<N>_noise<K>x<M>_<key>.json``.
 - **sgreflect** (fresh integrator per run, ``mi.load_dict``): the defaults and one knob at a time
-  (``SWEEP``). Its direct pass gets the spp of ``compare.balanced_spp`` (about as much time as
-  its indirect pass, measured once on the defaults at the scene's own spp: the ``spp`` row), the
-  same for every run of the scene, so that the knobs change only the indirect light.
+  (``SWEEP``). Its direct pass gets the spp of ``compare.balanced_spp`` (the lowest time x
+  error, from the defaults at the scene's own spp: the ``spp`` row), the same for every run of
+  the scene, so that the knobs change only the indirect light.
 - **path** ``max_depth=3`` at 1, 4, 16, ... spp (passes of 256), up to ``path_max_spp`` or to
   the first run slower than twice the slowest sgreflect run; and once at sgreflect's (defaults)
   time with ``compare.equal_time_render``.
@@ -230,6 +230,7 @@ class SceneRun:
     rows: list = field(default_factory=list)
     images: dict = field(default_factory=dict)
     summary: dict = field(default_factory=dict)
+    direct_note: str = ""      # how sgreflect's direct spp was chosen (``compare.balanced_spp``)
 
 
 def bench_scene(scene_path, settings, cache_dir, progress=True):
@@ -281,7 +282,10 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
     spp = compare.scene_spp(scene)
     probe = sgreflect("spp", spp, {}, spp)
     if settings.balance:
-        spp = compare.balanced_spp(scene, mi.load_dict({"type": "sgreflect"}), spp, probe["time_s"])
+        probe_ind = renders[-1][1]         # the probe's time includes a direct pass at spp
+        spp, run.direct_note = compare.balanced_spp(
+            scene, mi.load_dict({"type": "sgreflect"}), spp, probe["time_s"],
+            compare.relative_mse(ref.image - ref.indirect + probe_ind, ref.image), ref.image)
     if spp == probe["spp"]:              # the probe is the defaults run
         probe.update(knob="defaults", value="-")
         configs = configs[1:]
@@ -636,7 +640,8 @@ def write_report(runs, settings, path, wall_s, command):
         lines += ["", f"## {run.name} ({w}x{h})", "",
                   f"Reference: {run.ref.spp} spp, {run.ref.time_s:.1f} s when computed; noise floor "
                   f"rel MSE {run.ref.noise_rel_mse:.3g}, indirect rel L1 {run.ref.noise_ind_rel_l1:.3g}. "
-                  f"![plot](plots/{run.name}.png)", ""]
+                  + (f"sgreflect's {run.direct_note}. " if run.direct_note else "")
+                  + f"![plot](plots/{run.name}.png)", ""]
         if s["vpl"]:
             v = s["vpl"]
             lines += [f"VPL baseline at {s['vpl_count']} VPLs: {v['time_s']:.3g} s, rel MSE "
@@ -748,10 +753,13 @@ def write_results(runs, captions, settings, out_dir, wall_s, command):
 
 
 def bench(quick=False, scenes=None, out_dir=None, cache_dir=".cache/references", balance=True,
-          command="sgreflect bench"):
-    """``run`` in QUICK or FULL mode (output by default in out/bench_quick or out/bench), then
-    print each scene's verdicts and where the results are. Returns the ``BenchResult``."""
+          command="sgreflect bench", ref_spp=None):
+    """``run`` in QUICK or FULL mode (output by default in out/bench_quick or out/bench), with
+    the mode's reference spp unless ``ref_spp`` is given, then print each scene's verdicts and
+    where the results are. Returns the ``BenchResult``."""
     settings = replace(QUICK if quick else FULL, balance=balance)
+    if ref_spp is not None:
+        settings = replace(settings, ref_spp=int(ref_spp))
     out_dir = out_dir or Path("out") / ("bench_quick" if quick else "bench")
     res = run(scenes, settings, out_dir, cache_dir, command=command)
     for r in res.runs:

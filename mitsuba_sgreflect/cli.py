@@ -3,7 +3,7 @@
   sgreflect render SCENE.xml -o out.exr [--spp N] [--variant V] [-D name=value ...]
   sgreflect compare SCENE.xml [--ref-spp N] [--out DIR] [--cache DIR] [--variant V] [-D ...]
   sgreflect demo [--quick] [--out DIR] [--cache DIR] [--variant V]
-  sgreflect bench [--quick] [--scenes NAME ...] [--out DIR] [--cache DIR] [--variant V] [--no-balance]
+  sgreflect bench [--quick] [--scenes NAME ...] [--ref-spp N] [--out DIR] [--cache DIR] [--variant V] [--no-balance]
 
 ``-D name=value`` are XML substitutions (``<default name=...>``), e.g. ``-D resx=64``. The
 variant is the one importing the package chose (cuda_ad_rgb if it works, else llvm_ad_rgb)
@@ -98,9 +98,10 @@ def cmd_bench(args):
     mi = _set_variant(args.variant)
     print(f"[sgreflect] accuracy against time ({mi.variant()}, reference cache {args.cache})")
     command = " ".join(["sgreflect bench", *(["--quick"] if args.quick else []),
-                        *(["--scenes", *args.scenes] if args.scenes else [])])
+                        *(["--scenes", *args.scenes] if args.scenes else []),
+                        *(["--ref-spp", str(args.ref_spp)] if args.ref_spp else [])])
     accuracy_benchmark.bench(args.quick, args.scenes, args.out, args.cache, not args.no_balance,
-                             command)
+                             command, args.ref_spp)
 
 
 def parser():
@@ -115,8 +116,8 @@ def parser():
                        help="folder for cached reference renders (default: %(default)s)")
         q.add_argument("--out", type=Path, help="output folder (default: out/<scene name>)")
         q.add_argument("--no-balance", action="store_true",
-                       help="render sgreflect at the scene's spp instead of giving its direct pass "
-                            "about as much time as its indirect pass")
+                       help="render sgreflect at the scene's spp instead of the direct-pass spp "
+                            "at which its time x error is lowest (compare.balanced_spp)")
 
     r = sub.add_parser("render", help="render a scene with its own integrator")
     r.add_argument("scene")
@@ -148,6 +149,8 @@ def parser():
     b.add_argument("--quick", action="store_true", help="32x32 images and a reduced sweep (minutes)")
     b.add_argument("--scenes", nargs="+", metavar="SCENE",
                    help="scene files or names of shipped scenes (default: every scenes/*.xml)")
+    b.add_argument("--ref-spp", type=int, help="reference spp (default: the mode's, "
+                   "accuracy_benchmark.FULL or QUICK)")
     b.add_argument("--out", type=Path, help="output folder (default: out/bench, with --quick "
                    "out/bench_quick)")
     b.add_argument("--cache", default=".cache/references",

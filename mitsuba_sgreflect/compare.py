@@ -37,7 +37,10 @@ def _pair(img, ref):
     return img, ref
 
 
-def relative_mse(img, ref, eps=0.01):
+REL_MSE_EPS = 0.01
+
+
+def relative_mse(img, ref, eps=REL_MSE_EPS):
     """mean((img − ref)² / (ref² + eps)) over all pixels and channels."""
     img, ref = _pair(img, ref)
     return float(np.mean((img - ref) ** 2 / (ref ** 2 + eps)))
@@ -260,29 +263,46 @@ def metrics(img, ref, ind=None, ref_ind=None):
     return m
 
 
-def balanced_spp(scene, integ, spp, indirect_s, max_factor=64):
-    """spp for sgreflect's direct pass so that it costs about as long as its indirect pass.
-
-    The indirect part is noise-free, the direct part is Mitsuba's Monte Carlo: at a given time
-    budget the full image's error is lowest when the direct pass gets a comparable share of it.
-    Between the scene's spp and max_factor times that, in powers of two.
-    """
+def direct_noise(scene, integ, spp, ref):
+    """Warm time [s] of sgreflect's direct pass (``integ`` with ``indirect: false``) at ``spp``,
+    and the relative MSE its Monte Carlo noise adds at that spp, normalised as ``relative_mse``
+    against ``ref``: half the mean squared difference of two renders with seeds 0 and 1."""
     direct = mi.load_dict({**integ.properties(), "indirect": False})
     timed_render(scene, direct, spp=spp)                       # compile
-    direct_s = timed_render(scene, direct, spp=spp)[1]
-    factor = 2 ** int(np.clip(np.floor(np.log2(max(indirect_s / max(direct_s, 1e-6), 1.0))),
-                              0, np.log2(max_factor)))
-    return int(spp * factor)
+    first, seconds = timed_render(scene, direct, spp=spp, seed=0)
+    second, _ = timed_render(scene, direct, spp=spp, seed=1)
+    diff = first.astype(np.float64) - second
+    return seconds, float(np.mean(diff ** 2 / (np.asarray(ref, np.float64) ** 2 + REL_MSE_EPS)) / 2)
+
+
+def balanced_spp(scene, integ, spp, indirect_s, indirect_rel_mse, ref, max_factor=64):
+    """spp for sgreflect's direct pass at which its time x full-image error is lowest, and a note.
+
+    The indirect pass is noise-free and costs T_i = ``indirect_s`` seconds; the direct pass is
+    Mitsuba's Monte Carlo: at n spp it costs about t n / spp and adds V spp / n to the relative
+    MSE (t and V from ``direct_noise`` at ``spp``). The product (T_i + t n / spp)(E_i + V spp / n)
+    is lowest at n = spp sqrt(T_i V / (t E_i)), where the direct pass's share of the time equals
+    its share of the error. E_i is ``indirect_rel_mse``, the indirect part's relative MSE against
+    the reference (the one number the choice takes from it). Rounded to a power of two times
+    ``spp``, between ``spp`` and ``max_factor`` times it.
+    """
+    direct_s, noise = direct_noise(scene, integ, spp, ref)
+    best = np.sqrt(indirect_s * noise / (max(direct_s, 1e-6) * max(indirect_rel_mse, 1e-30)))
+    factor = 2 ** int(np.clip(np.round(np.log2(max(best, 1e-30))), 0, np.log2(max_factor)))
+    note = (f"direct pass at {spp * factor} spp: at {spp} spp it took {direct_s:.3f} s and added "
+            f"{noise:.2e} to the rel MSE, the indirect pass {indirect_s:.3f} s and {indirect_rel_mse:.2e}")
+    return int(spp * factor), note
 
 
 def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True, balance=True):
     """Render ``scene_path`` with its own integrator and with Mitsuba's ``path`` and measure both.
 
-    Steps: the scene's integrator twice (compile, then warm timing) and, when it is sgreflect
-    (has ``properties()``), its indirect part alone (``direct=False``); references ``path``
-    md3 and md2 at ``ref_spp`` (cached, see ``reference``); ``path`` md3 (and md2 with the same
-    seeds, for its indirect part) for the warm sgreflect time (``equal_time_render``). With
-    ``balance``, sgreflect's direct pass gets the spp of ``balanced_spp`` instead of the scene's.
+    Steps: references ``path`` md3 and md2 at ``ref_spp`` (cached, see ``reference``); when the
+    scene's integrator is sgreflect (has ``properties()``), its indirect part alone
+    (``direct=False``) and, with ``balance``, the direct pass's spp from ``balanced_spp`` instead
+    of the scene's (its note goes under the table); the scene's integrator twice (compile, then
+    warm timing); ``path`` md3 (and md2 with the same seeds, for its indirect part) for the warm
+    sgreflect time (``equal_time_render``).
     ``params`` are XML substitutions. Returns a ``Comparison``.
     """
     scene = load_scene(scene_path, params)
@@ -292,23 +312,25 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
     spp = scene_spp(scene)
     steps = tqdm(total=5, desc="compare", unit="step", disable=not progress, leave=False)
 
+    ref3 = reference(scene_path, ref_spp, 3, cache_dir, params, progress=progress)
+    steps.update()
+    ref2 = reference(scene_path, ref_spp, 2, cache_dir, params, progress=progress)
+    ref_ind = ref3.image - ref2.image
+    steps.update()
+
     has_props = hasattr(integ, "properties")
     own_name = "sgreflect" if has_props else f"scene integrator ({integ.class_name()})"
-    own_ind = None
+    own_ind, notes = None, []
     if has_props:
         ind_integ = mi.load_dict({**integ.properties(), "direct": False})
         timed_render(scene, ind_integ)                         # compile (and pre-render)
         own_ind, ind_s = timed_render(scene, ind_integ)
         if balance:
-            spp = balanced_spp(scene, integ, spp, ind_s)
+            spp, note = balanced_spp(scene, integ, spp, ind_s,
+                                     relative_mse(ref2.image + own_ind, ref3.image), ref3.image)
+            notes.append(note)
     _, first_s = timed_render(scene, spp=spp)
     own, warm_s = timed_render(scene, spp=spp)
-    steps.update()
-
-    ref3 = reference(scene_path, ref_spp, 3, cache_dir, params, progress=progress)
-    steps.update()
-    ref2 = reference(scene_path, ref_spp, 2, cache_dir, params, progress=progress)
-    ref_ind = ref3.image - ref2.image
     steps.update()
 
     path3 = mi.load_dict({"type": "path", "max_depth": 3})
@@ -319,7 +341,8 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
                            [eq_spp // eq.passes] * eq.passes, EQUAL_TIME_SEED)
     eq_ind = eq3 - eq2
 
-    res = Comparison(str(scene_path), film_size(scene), "sgreflect" if has_props else "scene_integrator")
+    res = Comparison(str(scene_path), film_size(scene), "sgreflect" if has_props else "scene_integrator",
+                     notes=notes)
     res.images = {"reference": ref3.image, "reference_md2": ref2.image,
                   "reference_indirect": ref_ind, res.own: own,
                   "path_equal_time": eq3, "path_equal_time_indirect": eq_ind}

@@ -9,6 +9,7 @@ import pytest
 mi.set_variant("llvm_ad_rgb")
 import mitsuba_sgreflect  # noqa: E402,F401  (registers sgreflect)
 from mitsuba_sgreflect import cli, compare, image_io  # noqa: E402
+from conftest import T, diffuse, plane_and_panel, render  # noqa: E402
 
 SCENE = Path(__file__).resolve().parent.parent / "scenes" / "seminar_triangle_sharp.xml"
 TINY = ["-D", "resx=16", "-D", "resy=16"]
@@ -42,6 +43,27 @@ def test_metrics_mixed_pixels():
     assert compare.relative_mse(img, ref) == pytest.approx((0.01 / 0.01 * 3) / 6, rel=1e-5)
     assert compare.relative_l1(img, ref) == pytest.approx(0.3 / 3.0, rel=1e-5)
     assert compare.energy_ratio(img, ref) == pytest.approx(3.3 / 3.0, rel=1e-5)
+
+
+def test_direct_noise_is_the_error_a_direct_render_at_that_spp_has():
+    # compare.balanced_spp weighs the direct pass's noise against the indirect part's error: the
+    # two-seed estimate must be the rel MSE a render at that spp shows against a converged one,
+    # and fall as 1/spp. A small area light over a diffuse floor (no heavy-tailed noise).
+    light = {"type": "rectangle", "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 8.0}},
+             "to_world": T().translate([0.0, 1.5, 1.0]).rotate([1, 0, 0], 90).scale(0.3)}
+    s = plane_and_panel(diffuse(0.5), light=light, res=24)
+    s["integrator"] = {"type": "sgreflect"}
+    scene = mi.load_dict(s)
+    integ = scene.integrator()
+    direct = mi.load_dict({**integ.properties(), "indirect": False})
+    converged = render(scene, direct, 4096, seed=99)
+    noise = {}
+    for spp in (4, 16):
+        noise[spp] = compare.direct_noise(scene, integ, spp, converged)[1]
+        actual = np.mean([compare.relative_mse(render(scene, direct, spp, seed=10 + k), converged)
+                          for k in range(4)])
+        assert 0.8 < actual / noise[spp] < 1.25, (spp, actual, noise[spp])
+    assert 3.0 < noise[4] / noise[16] < 5.3, noise
 
 
 def test_reference_cache(tmp_path):
