@@ -455,16 +455,15 @@ def verdict(summary):
         r = summary["ratios"][metric]
         et = ratio_text(r["equal_time_ratio"], r["equal_time_how"])
         ee = ratio_text(r["equal_error_ratio"], r["equal_error_how"])
-        text = f"{ERROR_LABELS[metric]}: equal-time error ratio {et}, equal-error time ratio {ee}"
+        ratios = f"equal-time error ratio {et}, equal-error time ratio {ee}"
         if not summary["glossy_caustics"]:
-            lines.append(f"{text}; no glossy caustics here, so the {GOAL:g}x goal does not apply")
+            lines.append(f"{ERROR_LABELS[metric]}: {ratios}; no glossy caustics here, so the {GOAL:g}x "
+                         "goal does not apply")
             continue
         worst = min(r["equal_time_ratio"], r["equal_error_ratio"])
-        if worst >= GOAL:
-            text = f"goal met. {text}"
-        else:
-            text = (f"goal NOT met (short by {GOAL / worst:.3g}x: "
-                    f"needs >= {GOAL:g}x for both). {text}")
+        status = "goal met" if worst >= GOAL else (f"goal NOT met, short by {GOAL / worst:.3g}x "
+                                                   f"(needs >= {GOAL:g}x for both)")
+        text = f"{ERROR_LABELS[metric]}: {status}: {ratios}"
         if metric in summary["sgreflect"]["below_reference_noise"]:
             text += "; sgreflect's error is within the reference's noise, so these ratios are lower bounds"
         lines.append(text)
