@@ -34,6 +34,17 @@ def _defines(pairs):
     return out
 
 
+def _positive_int(text):
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got '{text}'")
+    return value
+
+
 def _scene_file(path):
     path = Path(path)
     if not path.is_file():
@@ -99,7 +110,7 @@ def cmd_bench(args):
     print(f"[sgreflect] accuracy against time ({mi.variant()}, reference cache {args.cache})")
     command = " ".join(["sgreflect bench", *(["--quick"] if args.quick else []),
                         *(["--scenes", *args.scenes] if args.scenes else []),
-                        *(["--ref-spp", str(args.ref_spp)] if args.ref_spp else [])])
+                        *(["--ref-spp", str(args.ref_spp)] if args.ref_spp is not None else [])])
     accuracy_benchmark.bench(args.quick, args.scenes, args.out, args.cache, not args.no_balance,
                              command, args.ref_spp)
 
@@ -132,7 +143,7 @@ def parser():
 
     c = sub.add_parser("compare", help="side by side with Mitsuba's path tracer (max_depth=3)")
     c.add_argument("scene")
-    c.add_argument("--ref-spp", type=int, default=8192, help="reference spp (default: %(default)s)")
+    c.add_argument("--ref-spp", type=_positive_int, default=8192, help="reference spp (default: %(default)s)")
     common(c)
     c.add_argument("-D", dest="define", action="append", metavar="NAME=VALUE",
                    help="XML substitution, e.g. -D resx=64 (repeatable)")
@@ -149,7 +160,7 @@ def parser():
     b.add_argument("--quick", action="store_true", help="32x32 images and a reduced sweep (minutes)")
     b.add_argument("--scenes", nargs="+", metavar="SCENE",
                    help="scene files or names of shipped scenes (default: every scenes/*.xml)")
-    b.add_argument("--ref-spp", type=int, help="reference spp (default: the mode's, "
+    b.add_argument("--ref-spp", type=_positive_int, help="reference spp (default: the mode's, "
                    "accuracy_benchmark.FULL or QUICK)")
     b.add_argument("--out", type=Path, help="output folder (default: out/bench, with --quick "
                    "out/bench_quick)")

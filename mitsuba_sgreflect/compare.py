@@ -37,10 +37,7 @@ def _pair(img, ref):
     return img, ref
 
 
-REL_MSE_EPS = 0.01
-
-
-def relative_mse(img, ref, eps=REL_MSE_EPS):
+def relative_mse(img, ref, eps=0.01):
     """mean((img − ref)² / (ref² + eps)) over all pixels and channels."""
     img, ref = _pair(img, ref)
     return float(np.mean((img - ref) ** 2 / (ref ** 2 + eps)))
@@ -271,8 +268,8 @@ def direct_noise(scene, integ, spp, ref):
     timed_render(scene, direct, spp=spp)                       # compile
     first, seconds = timed_render(scene, direct, spp=spp, seed=0)
     second, _ = timed_render(scene, direct, spp=spp, seed=1)
-    diff = first.astype(np.float64) - second
-    return seconds, float(np.mean(diff ** 2 / (np.asarray(ref, np.float64) ** 2 + REL_MSE_EPS)) / 2)
+    ref = np.asarray(ref, np.float64)
+    return seconds, relative_mse(ref + first - second, ref) / 2    # (first - second)² over ref² + eps
 
 
 def balanced_spp(scene, integ, spp, indirect_s, indirect_rel_mse, ref, max_factor=64):

@@ -114,3 +114,8 @@ def test_cli_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         cli.main(["no-such-command"])
     assert e.value.code != 0
+    for command in ("compare", "bench"):
+        with pytest.raises(SystemExit) as e:
+            cli.main([command, *(["scene.xml"] if command == "compare" else []), "--ref-spp", "0"])
+        assert e.value.code != 0
+        assert "positive integer" in capsys.readouterr().err
