@@ -25,26 +25,27 @@ directions toward its bounding box (axis a_b, half-angle beta_b):
   0): without this test a receiver on a floor or wall refined its own surface's tree, whose bound
   is unbounded around it, for nothing.
 
-The cut refines, per receiver, the node it pops from a depth-first stack (the child with the
-larger error on top) while that node's error exceeds both ``cut_error`` times the running
-estimate of the receiver's total (Lightcuts' criterion, with the sum of all roots' estimates as
-the start) and the floor its share of the ``max_cut`` budget sets, and that share has room for
-its two children. The budget is split as the traversal descends, toward what a global priority
-queue (refine the largest error first) would select: each subtree has a need (``_need``); where
-the room left covers both children's needs, the child visited first may use all but its
-sibling's need, else a part in proportion to its need, and the sibling gets whatever the first
-one left. Where the room cannot meet the threshold, the threshold both children are refined to
-is raised to the one the room can meet (``_raised``), so that a lower ``cut_error`` than the
-budget allows changes little (measured, ``benchmarks/cut_knobs.py``: on the Cornell box
-cut_error 0.002 -> 0.0005 was 2.6 % worse against brute force, 17 % at 24 x 24 with the trees
-in ``scene_order``'s order, a strict xfail in the tests; a split in proportion to the needs
-alone made it 13 % better but the default cut 45 % slower). Where the bounds are loose near the
-receiver every subtree's need is its leaf count, the split gives each slightly less than that,
-and nodes are accepted at the bottom while budget goes unused elsewhere (the ring's floor by its
-foot: 259 of 1000 elements, an 8-leaf node 9x too bright accepted). Roots share the budget the
-same way, in their order. (A single budget for the whole traversal was spent on the first
-subtrees when the threshold asked for more than it held, and the rest accepted near the root: a
-lower ``cut_error`` gave a worse image.)
+The cut refines a node while its error exceeds ``cut_error`` times the running estimate of the
+receiver's total (Lightcuts' criterion, with the sum of all roots' estimates as the start; the
+estimate is taken at least DARK_FRACTION of the scene's typical one-bounce radiance) and holds
+at most ``max_cut`` elements. Where the budget binds, a global priority queue (refine the
+largest error first) would stop at a cut whose elements' errors all lie below a threshold higher
+than cut_error's; a per-lane heap does not vectorise. The traversal here is depth first (the
+child with the larger error first) and selects, in one pass, the cuts of LEVELS nested
+thresholds, cut_error x estimate x ``LEVEL_SCALES[j]``: at level j a node is refined where its
+error exceeds that threshold and all its ancestors are refined at j, so each level's cut refines
+the next one's. It refines at the lowest level whose cut has room for two more elements,
+counting one for each subtree still to be visited inside that level's cut; where it has none,
+it goes up to the lowest level that has (the top level accepts where even it has none), and
+never comes down. Every element it visits is added to the light and size of each level whose
+cut holds it; the receiver's light is that of the level it ended at. So the cut is a
+largest-error-first cut up to a factor 2 in the threshold, and a ``cut_error`` lower than the
+budget allows selects the same thresholds, shifted by whole levels, up to how the running
+estimate differs along the way (measured, ``benchmarks/cut_knobs.py``: the Cornell box's image
+at cut_error 0.0005 is as close to brute force as at 0.002, where the depth-first split of the
+budget by estimated need, before, made it 40 % worse; on a band of 2e4 triangles with max_cut
+300, 0.002 is still 21 % worse than 0.01). What it costs: the visits at the levels below the one
+it ends at (up to 7 times max_cut, ``record_capacity``).
 Leaves are evaluated exactly by ``one_bounce``. The traversal (see ``tree_radiance``) vectorises
 where a priority queue would not: all lanes step together, each on its own node.
 """
@@ -52,6 +53,7 @@ from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 from . import kernel_function, sg
 from .reflected_light import COS_EPS, held_blend, outgoing_factor, shape_factor, transmission
@@ -63,54 +65,52 @@ VISIBILITY_TARGETS = 4
 #: A node of at most this many triangles whose shadow rays are all blocked counts as hidden
 #: (``_estimate_and_error``).
 HIDDEN_NODE_LEAVES = 32
-#: Upper bound of the solid angle for a receiver inside a node's bounding sphere: large but
+#: Upper bound of the solid angle for a receiver inside a node's bounding box: large but
 #: finite, so that a zero factor next to it still gives 0 (inf x 0 would be NaN).
 OMEGA_INSIDE = 1e30
+#: A receiver darker than this fraction of the scene's typical one-bounce radiance
+#: (``scene_data._radiance_scale``) is held to the absolute error of one that bright: its light
+#: is not worth a cut of max_cut elements (a band's dark floor spent it on 1e-9 of light).
+DARK_FRACTION = 1e-3
+#: The cut is selected at once at nested thresholds cut_error x the running estimate x these
+#: (LEVELS of them, at most 15: a level is kept in 4 bits); the image takes the lowest level whose
+#: cut fits ``max_cut``. Steps of 2, then of 16 up to 2^20, as a receiver near a reflector can have
+#: nodes whose bound is 1e5 times its light.
+LEVEL_SCALES = [2.0 ** j for j in range(8)] + [2.0 ** 8 * 16.0 ** j for j in range(4)]
+LEVELS = len(LEVEL_SCALES)
 
 
 def _mean(c):
     return (c.x + c.y + c.z) * (1.0 / 3.0)
 
 
-def _need(err, leaves, threshold):
-    """Elements a subtree may need for its error to fall below threshold: sqrt(err / threshold),
-    at least 1 and at most its leaf count (all its leaves for an infinite error or a zero
-    threshold). Measured (indirect light against brute force on a band of 2e4 triangles and the
-    Cornell box): err / threshold over-reserves for siblings with loose bounds (the band's default
-    image 5x worse) and, as the floor of a threshold, leaves the budget unused; the square root
-    does neither (children's bounds shrink faster than their parent's error is split)."""
-    return dr.minimum(leaves, dr.maximum(1.0, dr.sqrt(err / dr.maximum(threshold, 1e-30))))
+def _levels_refined(err, threshold):
+    """Levels j (UInt32, 0 .. LEVELS) at which a node of error `err` is refined: those whose
+    threshold, threshold x 2^j, it exceeds (all for an unbounded error, none for 0)."""
+    q = mi.UInt32(0)
+    for j in range(LEVELS):
+        q += dr.select(err > threshold * LEVEL_SCALES[j], mi.UInt32(1), mi.UInt32(0))
+    return q
 
 
-def _claim(err):
-    """sqrt(err) for a finite error, 0 for an unbounded one (which claims all its leaves)."""
-    return dr.sqrt(dr.select(dr.isfinite(err), err, 0.0))
+def _pick(values, k):
+    """values[k] for a per-lane index k (UInt32) into a Python list."""
+    out = values[0]
+    for j in range(1, len(values)):
+        out = dr.select(k == j, values[j], out)
+    return out
 
 
-def _raised(threshold, needs, claims, room):
-    """The threshold, raised where `room` elements cannot meet the `needs` it sets (summed) to
-    the one at which they meet the needs of errors whose claims (``_claim``) sum to `claims`."""
-    t = dr.maximum(threshold, dr.square(claims / dr.maximum(room, 1.0)))
-    return dr.select(needs > room, t, threshold)
+def _store(words, depth, q, on):
+    """Write the 4-bit value q for path depth `depth` into `words` (8 depths per UInt32)."""
+    shift = (depth & 7) << 2
+    mask = ~(mi.UInt32(0xF) << shift)
+    return [dr.select(on & ((depth >> 3) == i), (w & mask) | (q << shift), w) for i, w in enumerate(words)]
 
 
-def _share(room, need, need_rest, reserve):
-    """Elements of `room` the next part may use: all but what the parts after it need where room
-    suffices, else in proportion to its need; at least 1, leaving `reserve` (one per later part)."""
-    share = dr.maximum(dr.floor(room * need / (need + need_rest)), room - need_rest)
-    return dr.maximum(dr.minimum(share, room - reserve), 1.0)
-
-
-def _pack(deadline, floor):
-    """A pending level's deadline (saturated to [0, 65535]) and threshold floor (the top 16 bits
-    of its float: rounded toward zero, so the floor only ever refines more) in one UInt32."""
-    high = dr.reinterpret_array(mi.UInt32, mi.Float(floor)) & 0xFFFF0000
-    return high | mi.UInt32(dr.clip(deadline, 0.0, 65535.0))
-
-
-def _unpack(word):
-    """(deadline, floor) from ``_pack``."""
-    return mi.Float(word & 0xFFFF), dr.reinterpret_array(mi.Float, word & 0xFFFF0000)
+def _load(words, depth):
+    """The 4-bit value ``_store`` wrote for `depth`."""
+    return (_pick(words, depth >> 3) >> ((depth & 7) << 2)) & 0xF
 
 
 @dataclass
@@ -119,7 +119,7 @@ class _NodeView:
     r: mi.Vector3f          # unit direction from the receiver to the node's centre
     a_b: mi.Vector3f        # axis of the cone of directions toward the node's bounding box
     beta_b: mi.Float        # its half-angle (pi when the receiver is inside the bounding sphere)
-    inside: mi.Bool         # the receiver is inside the bounding sphere: the upper bound is unbounded
+    inside: mi.Bool         # the receiver is inside the bounding box: the upper bound is unbounded
     behind: mi.Bool         # the bounding box lies behind the receiver's tangent plane: no light
     front: mi.Bool          # the receiver is on the front side of the node's mean plane
     front_possible: mi.Bool
@@ -168,9 +168,10 @@ def _view(b, n, rec, active):
     to_box = box_c - x
     d_b = dr.norm(to_box)
     a_b = to_box / dr.maximum(d_b, 1e-20)
-    inside = d_b <= radius * 1.0001
-    beta_b = dr.select(inside, dr.pi, dr.asin(dr.minimum(radius / dr.maximum(d_b, 1e-20), 1.0)))
-    d_min = dr.maximum(dr.norm(x - dr.clip(x, lo, hi)), 1e-6 * (radius + d_b))
+    beta_b = dr.select(d_b <= radius * 1.0001, dr.pi, dr.asin(dr.minimum(radius / dr.maximum(d_b, 1e-20), 1.0)))
+    gap, gap_floor = dr.norm(x - dr.clip(x, lo, hi)), 1e-6 * (radius + d_b)
+    inside = gap <= gap_floor
+    d_min = dr.maximum(gap, gap_floor)
     # the box's farthest reach in front of the receiver's tangent plane; up to the rounding of the
     # coordinates, none (a receiver on a flat node's own plane sees none of it)
     reach = dr.dot(rec.n, to_box) + dr.dot(dr.abs(rec.n), 0.5 * (hi - lo))
@@ -229,7 +230,7 @@ def _mask_integral(V, axis, sharpness, stretch=None):
 def node_estimate(scene, si, data, rec, e, active, visibility):
     """Estimate, lower and upper bound (Color3f each) of the unoccluded light of inner node
     element e (the estimate clamped into the bound), the node's visibility (Float) and whether
-    the upper bound is unbounded (Bool: the receiver is inside the node's bounding sphere)."""
+    the upper bound is unbounded (Bool: the receiver is inside the node's bounding box)."""
     b, fx = data.buffers, data.effects
     n = e - data.n_triangles
     V = _view(b, n, rec, active)
@@ -376,35 +377,75 @@ def _element(scene, si, data, rec, e, active, leaf, visibility, take_hidden):
                                                     take_hidden))
 
 
+def record_capacity(max_cut, n_roots):
+    """Entries a lane's ``CutRecord`` holds: what it visits at every level, four times its largest
+    cut and 4096 more (measured on a band of 2e4 triangles: up to 5.7 times max_cut 1000 and
+    7.4 times max_cut 300, where the traversal ends 8 to 10 levels above its first)."""
+    return 4 * (max(max_cut, n_roots) + 1) + 4096
+
+
 @dataclass
 class CutRecord:
-    """Where ``tree_radiance`` writes each lane's cut: lane k's elements go to
-    ids[k cap : k cap + size[k]], in traversal order (at most cap of them)."""
+    """Where ``tree_radiance`` writes what each lane visits, to recover its cut (``selected``).
+
+    Lane k writes its visited elements to ids[k cap : k cap + size[k]] (at most cap of them), each
+    with the levels (``LEVELS``) whose cut holds it, lo | hi << 8 for levels lo .. hi - 1, in
+    `levels`; `level` is the level the lane's image took."""
     ids: mi.UInt32
+    levels: mi.UInt32
     size: mi.UInt32
+    level: mi.UInt32
     cap: int
+
+    @classmethod
+    def empty(cls, lanes, cap):
+        return cls(dr.zeros(mi.UInt32, lanes * cap), dr.zeros(mi.UInt32, lanes * cap), dr.zeros(mi.UInt32, lanes),
+                   dr.zeros(mi.UInt32, lanes), cap)
+
+    def selected(self):
+        """(ids (lanes, width) uint32, counts (lanes,)): each lane's cut, its first counts[k]
+        entries (in traversal order; then padding, as wide as the largest cut). A lane that
+        visited more than cap elements lost some and gets no cut (count 0)."""
+        dr.eval(self.ids, self.levels, self.size, self.level)
+        ids = self.ids.numpy().reshape(-1, self.cap)
+        levels = self.levels.numpy().reshape(-1, self.cap)
+        size, level = self.size.numpy(), self.level.numpy()[:, None]
+        keep = ((np.arange(self.cap)[None, :] < size[:, None]) & ((levels & 0xFF) <= level) & (level < (levels >> 8))
+                & (size <= self.cap)[:, None])
+        counts = keep.sum(axis=1)
+        rows, cols = np.nonzero(keep)
+        out = np.zeros((len(size), max(1, counts.max(initial=0))), np.uint32)
+        out[rows, np.cumsum(keep, axis=1, dtype=np.int32)[rows, cols] - 1] = ids[rows, cols]
+        return out, counts
 
 
 def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, visibility, record=None):
     """Add to L (Color3f, the loose triangles' light) the light of a cut through every tree.
 
     leaf(t, active) -> Color3f is the exact light of triangle t. Returns (L, elements in the cut).
-    With a ``CutRecord``, each lane also writes the elements of its cut there.
+    With a ``CutRecord``, each lane also writes what it visits there.
 
-    The depth-first traversal keeps its path in bits: a bit per level (UInt32: trees up to 32
-    levels, 4e9 triangles) records that the other child of the path's node at that level is still
-    to be visited (and which one it is); going back up follows parent pointers. Per pending level,
-    what the pending child inherits, the budget deadline (the cut size by which the parent's
-    subtree must be done) and the threshold floor, is packed into one of 32 UInt32 registers
-    (``_pack``; a Dr.Jit local array instead made LLVM take tens of minutes to compile the ISM
-    kernel). A pending child's estimate is computed again when it is visited. Each step traces
-    the leaf code once and the node code twice, which keeps the kernel (and its compile time)
-    small.
+    The cuts of all LEVELS levels are selected in one depth-first traversal (see the module's
+    docstring). Per lane: the level it refines at (``cur``, never lowered), and per level the light
+    and element count of the cut so far and the number of pending subtrees inside that level's cut
+    region. Each element carries ``q``, the levels at which all its ancestors are refined (LEVELS
+    at a root); a pending child whose q is at most ``cur`` lies inside an element accepted there
+    and is skipped unseen.
+
+    The path is kept in bits: a bit per depth (UInt32: trees up to 32 levels, 4e9 triangles)
+    records that the other child of the path's node at that depth is still to be visited (and
+    which one it is); going back up follows parent pointers; the pending child's q is packed into
+    4 UInt32 (``_store``). A pending child's estimate is computed again when it is visited. Each
+    step traces the leaf code once and the node code twice, which keeps the kernel (and its
+    compile time) small.
     """
     b = data.buffers
     n_roots = dr.opaque(mi.UInt32, data.n_roots)
     N = data.n_triangles
     lane = dr.arange(mi.UInt32, dr.width(rec.p))
+    zero = dr.select(active, mi.UInt32(0), mi.UInt32(0))
+    top = mi.UInt32(LEVELS - 1)
+    dark = dr.opaque(mi.Float, DARK_FRACTION * data.radiance_scale)
 
     def nothing_yet(L_est):
         """Where the running estimate is 0 (``_estimate_and_error``'s take_hidden)."""
@@ -416,135 +457,118 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
     def element(e, act, L_est):
         return _element(scene, si, data, rec, e, act, leaf, visibility, nothing_yet(L_est))
 
-    def put(e, count, act):
-        """Write element e into the lane's cut record at position `count`."""
+    def take(cuts, e, v, lo, hi, cur, written, act):
+        """Element e (light v) is in the cut of levels lo .. hi - 1: add it to those at or above
+        cur, and write it into the lane's record. Returns (cuts, written)."""
+        Ls, counts = cuts
+        for j in range(LEVELS):
+            on = act & (cur <= j) & (lo <= j) & (hi > j)
+            Ls[j] = Ls[j] + dr.select(on, v, 0.0)
+            counts[j] = counts[j] + dr.select(on, 1.0, 0.0)
         if record is not None:
-            k = mi.UInt32(count)
-            dr.scatter(record.ids, e, lane * record.cap + k, act & (k < record.cap))
+            k = mi.UInt32(written)
+            slot = lane * record.cap + k
+            dr.scatter(record.ids, e, slot, act & (k < record.cap))
+            dr.scatter(record.levels, lo | (hi << 8), slot, act & (k < record.cap))
+        return (Ls, counts), written + dr.select(act, 1.0, 0.0)
 
     def child(e, which, act):
         n = e - N
         return dr.select(which, dr.gather(mi.UInt32, b['node_right'], n, act),
                          dr.gather(mi.UInt32, b['node_left'], n, act))
 
-    def root_terms(err, n):
-        """A root's part of `rest`: [claim, leaves if its error is finite, leaves if not]."""
-        bounded = dr.isfinite(err)
-        return [_claim(err), dr.select(bounded, n, 0.0), dr.select(bounded, 0.0, n)]
-
-    def roots_body(r, total, rest):
+    def roots_body(r, total):
         root = dr.gather(mi.UInt32, b['roots'], r, active)
-        v, err = estimate(root, active, total)
-        return r + 1, total + v, [a + c for a, c in zip(rest, root_terms(err, _leaf_count(b, root, active)))]
-    _, L_est, rest = dr.while_loop((mi.UInt32(0), L, [mi.Float(0.0)] * 3),
-                                   lambda r, *_: active & (r < n_roots), roots_body)
+        return r + 1, total + estimate(root, active, total)[0]
+    _, L_est = dr.while_loop((mi.UInt32(0), L), lambda r, *_: active & (r < n_roots), roots_body)
 
-    def tree_body(r, L, L_est, count, rest, levels):
-        pending_roots = mi.Float(n_roots - r - 1)       # each still counts as one element of the cut
-        zero = dr.select(active, mi.UInt32(0), mi.UInt32(0))
+    def tree_body(r, cuts, pend, cur, written, L_est, words):
+        later_roots = mi.Float(n_roots - r - 1)        # each will add at least one element to every cut
 
-        def children(e, refine, L, L_est, count):
-            """Evaluate both children of e (a 2-step loop, so the leaf and node code is traced once):
-            leaves go straight into L; returns (child, value, error) of each."""
-            def body(k, c, cv, ce, L, L_est, count):
+        def children(e, refine, q, cuts, cur, written, L_est):
+            """Evaluate both children of e (refined at levels below q; a 2-step loop, so the leaf
+            and node code is traced once): leaves go straight into the cuts; returns (child, value,
+            error) of each."""
+            def body(k, c, cv, ce, cuts, written, L_est):
                 kid = child(e, k == 1, refine)
                 v, err = element(kid, refine, L_est)
-                is_leaf = refine & (kid < N)
-                put(kid, count, is_leaf)
+                cuts, written = take(cuts, kid, v, zero, q, cur, written, refine & (kid < N))
                 first = k == 0
                 c = [dr.select(first, kid, c[0]), dr.select(first, c[1], kid)]
                 cv = [dr.select(first, v, cv[0]), dr.select(first, cv[1], v)]
                 ce = [dr.select(first, err, ce[0]), dr.select(first, ce[1], err)]
-                return (k + 1, c, cv, ce, L + dr.select(is_leaf, v, 0.0), L_est + dr.select(refine, v, 0.0),
-                        count + dr.select(is_leaf, 1.0, 0.0))
-            state = (mi.UInt32(0), [zero, zero], [mi.Color3f(0.0)] * 2, [mi.Float(0.0)] * 2, L, L_est, count)
+                return k + 1, c, cv, ce, cuts, written, L_est + dr.select(refine, v, 0.0)
+            state = (mi.UInt32(0), [zero, zero], [mi.Color3f(0.0)] * 2, [mi.Float(0.0)] * 2, cuts, written, L_est)
             return dr.while_loop(state, lambda k, *rest: refine & (k < 2), body, label='sgreflect_cut_children')[1:]
 
-        def step(e, v, err, known, level, pending, second, done, L, L_est, count, deadline, floor, rest, levels):
+        def step(e, v, err, known, q_up, depth, pending, second, done, cuts, pend, cur, written, L_est, words):
             on = active & ~done
-            need = on & ~known                      # a pending child (or the root) just reached: estimate it
+            need = on & ~known & (q_up > cur)       # a pending child (or the root) just reached: estimate it
             v_new, err_new = estimate(e, need, L_est)
             v, err = dr.select(need, v_new, v), dr.select(need, err_new, err)
-            threshold = cut_error * _mean(L_est)
-            # a root's share of the budget, against the need of the roots still to come (at least
-            # one element each), and its floor: the threshold the room left can meet for them all
-            at_root = need & (level == 0)
-            root_leaves = _leaf_count(b, e, at_root)
-            rest = [dr.select(at_root, a - c, a) for a, c in zip(rest, root_terms(err, root_leaves))]
-            rest_need = rest[2] + dr.minimum(rest[1], rest[0] / dr.sqrt(dr.maximum(threshold, 1e-30)))
-            rest_need = dr.maximum(rest_need, pending_roots)
-            root_need = _need(err, root_leaves, threshold)
-            root_share = _share(max_cut - count, root_need, rest_need, pending_roots)
-            deadline = dr.select(at_root, count + root_share, deadline)
-            floor = dr.select(at_root, _raised(threshold, root_need + rest_need, _claim(err) + rest[0], max_cut - count),
-                              floor)
-            refine = on & (err > dr.maximum(threshold, floor)) & (count + 2.0 <= deadline)
-            accept = on & ~refine
-            put(e, count, accept)
-            L += dr.select(accept, v, 0.0)
-            count += dr.select(accept, 1.0, 0.0)
+            q = dr.minimum(_levels_refined(err, cut_error * dr.maximum(_mean(L_est), dark)), q_up)
+            # refining e turns one element into at least two: where the current level's cut has no
+            # room for that, go up to the lowest level that has (the top one refines no further)
+            counts = cuts[1]
+            fits = [c + p + later_roots + 2.0 <= max_cut for c, p in zip(counts, pend)]
+            higher = top
+            for j in reversed(range(LEVELS - 1)):
+                higher = dr.select((j > cur) & fits[j], mi.UInt32(j), higher)
+            cur = dr.select(on & (q_up > cur) & (q > cur) & ~_pick(fits, cur), higher, cur)
+            seen = on & (q_up > cur)
+            refine = seen & (q > cur) & _pick(fits, cur)
+            q = dr.select(refine, q, dr.minimum(q, cur))
+            cuts, written = take(cuts, e, v, q, q_up, cur, written, seen & (dr.maximum(q, cur) < q_up))
             L_est -= dr.select(refine, v, 0.0)
-            kids, vals, errs, L, L_est, count = children(e, refine, L, L_est, count)
+            kids, vals, errs, cuts, written, L_est = children(e, refine, q, cuts, cur, written, L_est)
             inner = [refine & (c >= N) for c in kids]
             # go down to the inner child with the larger error; the other one waits
             both = inner[0] & inner[1]
             take_right = (both & (errs[1] > errs[0])) | (~inner[0] & inner[1])
             down = inner[0] | inner[1]
-            # both children are refined to the threshold the room left can meet (never below this
-            # node's floor); the child taken first gets its share of the room, the pending one
-            # inherits this node's deadline (and with it whatever the first one leaves)
-            room = deadline - count
-            kid_leaves = [_leaf_count(b, c, both) for c in kids]
-            t = _raised(threshold, _need(errs[0], kid_leaves[0], threshold) + _need(errs[1], kid_leaves[1], threshold),
-                        _claim(errs[0]) + _claim(errs[1]), room)
-            t = dr.maximum(floor, t)
-            needs = [_need(ek, n, t) for n, ek in zip(kid_leaves, errs)]
-            first_share = _share(room, dr.select(take_right, needs[1], needs[0]),
-                                 dr.select(take_right, needs[0], needs[1]), 1.0)
-            levels = [dr.select(both & (level == k), _pack(deadline, t), w) for k, w in enumerate(levels)]
-            deadline = dr.select(both, count + first_share, deadline)
-            floor = dr.select(down, t, floor)
-            bit = mi.UInt32(1) << level
+            words = _store(words, depth, q, both)
+            pend = [p + dr.select(both & (q > j), 1.0, 0.0) for j, p in enumerate(pend)]
+            bit = mi.UInt32(1) << depth
             pending = dr.select(both, pending | bit, pending)
             second = dr.select(both, dr.select(take_right, second & ~bit, second | bit), second)
             e = dr.select(down, dr.select(take_right, kids[1], kids[0]), e)
             v = dr.select(down, dr.select(take_right, vals[1], vals[0]), v)
             err = dr.select(down, dr.select(take_right, errs[1], errs[0]), err)
-            level = dr.select(down, level + 1, level)
+            q_up = dr.select(down, q, q_up)
+            depth = dr.select(down, depth + 1, depth)
 
-            # otherwise go back up to the deepest level with a pending child, and take it
+            # otherwise go back up to the deepest depth with a pending child, and take it
             up = on & ~down
             done |= up & (pending == 0)
             up &= pending != 0
             target = 31 - dr.lzcnt(pending)
 
-            def climb(e, level):
-                return dr.gather(mi.UInt32, b['node_parent'], e - N, up), level - 1
-            e, level = dr.while_loop((e, level), lambda e, level: up & (level > target), climb,
+            def climb(e, depth):
+                return dr.gather(mi.UInt32, b['node_parent'], e - N, up), depth - 1
+            e, depth = dr.while_loop((e, depth), lambda e, depth: up & (depth > target), climb,
                                      label='sgreflect_cut_climb')
             bit = mi.UInt32(1) << target
             e = dr.select(up, child(e, (second & bit) != 0, up), e)
             pending = dr.select(up, pending & ~bit, pending)
-            level = dr.select(up, target + 1, level)
-            word = levels[0]
-            for k in range(1, len(levels)):
-                word = dr.select(target == k, levels[k], word)
-            stored = _unpack(word)
-            deadline, floor = dr.select(up, stored[0], deadline), dr.select(up, stored[1], floor)
-            return e, v, err, ~up, level, pending, second, done, L, L_est, count, deadline, floor, rest, levels
+            depth = dr.select(up, target + 1, depth)
+            q_up = dr.select(up, _load(words, target), q_up)
+            pend = [p - dr.select(up & (q_up > j), 1.0, 0.0) for j, p in enumerate(pend)]
+            return e, v, err, ~up, q_up, depth, pending, second, done, cuts, pend, cur, written, L_est, words
 
         root = dr.gather(mi.UInt32, b['roots'], r, active)
-        state = dr.while_loop((root, mi.Color3f(0.0), mi.Float(0.0), ~active, zero, zero, zero, ~active,
-                               L, L_est, count, mi.Float(0.0), mi.Float(0.0), rest, levels),
-                              lambda *s: active & ~s[7], step, label='sgreflect_cut')
-        return (r + 1, *state[8:11], *state[13:])
+        state = dr.while_loop((root, mi.Color3f(0.0), mi.Float(0.0), ~active, mi.UInt32(LEVELS), zero, zero, zero,
+                               ~active, cuts, pend, cur, written, L_est, words),
+                              lambda *s: active & ~s[8], step, label='sgreflect_cut')
+        return (r + 1, *state[9:])
 
-    levels = [mi.UInt32(0)] * 32        # per pending level: what its pending child inherits (_pack)
-    _, L, _, count, *_ = dr.while_loop((mi.UInt32(0), L, L_est, mi.Float(0.0), rest, levels),
-                                      lambda r, *_: active & (r < n_roots), tree_body, label="sgreflect_trees")
+    cuts = ([mi.Color3f(0.0)] * LEVELS, [mi.Float(0.0)] * LEVELS)
+    state = (mi.UInt32(0), cuts, [mi.Float(0.0)] * LEVELS, zero, mi.Float(0.0), L_est, [zero] * 4)
+    _, (Ls, counts), _, cur, written, *_ = dr.while_loop(state, lambda r, *_: active & (r < n_roots), tree_body,
+                                                         label="sgreflect_trees")
     if record is not None:
-        dr.scatter(record.size, mi.UInt32(count), lane, active)
-    return L, count
+        dr.scatter(record.size, mi.UInt32(written), lane, active)
+        dr.scatter(record.level, cur, lane, active)
+    return L + _pick(Ls, cur), _pick(counts, cur)
 
 
 @dataclass

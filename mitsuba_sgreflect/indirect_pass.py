@@ -46,6 +46,9 @@ BORROW_COS = 0.99
 #: is what a silhouette pixel needs most (``_edge_values``).
 SHADED_PER_AXIS = 4
 
+#: Cut-point record entries (``cut.CutRecord``) held at once: 128 MiB on the device.
+RECORD_ENTRIES = 1 << 24
+
 log = logging.getLogger("sgreflect")
 
 
@@ -205,7 +208,7 @@ def _edge_values(shade_fn, surface_fn, sensor, centres, edge, k):
 class SharedCutPass:
     """Pixel centres shaded with cuts selected every ``spacing`` pixels (``cut_points``).
 
-    cap: the largest cut a receiver can select (elements); leaf_first: ``tree.leaf_spans``'s first."""
+    cap: the entries of a cut point's record (``cut.record_capacity``); leaf_first: ``tree.leaf_spans``'s first."""
     spacing: int
     cap: int
     leaf_first: np.ndarray
@@ -219,14 +222,22 @@ class SharedCutPass:
         y, x = (a.ravel() for a in np.mgrid[0:h, 0:w])
         img = np.zeros((h * w, 3))
 
-        # The cut points select their cuts and keep them.
+        # The cut points select their cuts and keep them, RECORD_ENTRIES record entries at a time.
         gx, gy = grid.points()
-        record = cut.CutRecord(dr.zeros(mi.UInt32, grid.size * self.cap), dr.zeros(mi.UInt32, grid.size),
-                               self.cap)
-        img[gy * w + gx] = _shade(shade_fn, sensor, gx + 0.5, gy + 0.5, size, record)
-        dr.eval(record.ids, record.size)
-        ids = np.asarray(record.ids.numpy(), np.int64).reshape(grid.size, self.cap)
-        counts = np.minimum(np.asarray(record.size.numpy(), np.int64), self.cap)
+        chunk = max(1, RECORD_ENTRIES // self.cap)
+        parts = []
+        for k in range(0, grid.size, chunk):
+            c = slice(k, k + chunk)
+            record = cut.CutRecord.empty(len(gx[c]), self.cap)
+            img[gy[c] * w + gx[c]] = _shade(shade_fn, sensor, gx[c] + 0.5, gy[c] + 0.5, size, record)
+            parts.append(record.selected() + (int((record.size.numpy() > self.cap).sum()),))
+        width = max(p[0].shape[1] for p in parts)
+        ids = np.concatenate([np.pad(p[0], ((0, 0), (0, width - p[0].shape[1]))) for p in parts])
+        counts = np.concatenate([p[1] for p in parts])
+        lost = sum(p[2] for p in parts)
+        if lost:
+            log.info("sgreflect: %d of %d cut points visited more than %d elements; the pixels around them "
+                     "select their own cuts", lost, grid.size, self.cap)
 
         # The other pixels: merged corner cuts where the three corners agree, else their own.
         rest = np.nonzero(~grid.is_point(w, h).ravel())[0]
@@ -237,7 +248,7 @@ class SharedCutPass:
         if share.any():
             ids = cut_points.sort_by_leaf(ids, counts, self.leaf_first)
             shared = cut.SharedCuts(to_device(mi.UInt32, ids, np.uint32), to_device(mi.UInt32, counts, np.uint32),
-                                    self.cap, [to_device(mi.UInt32, corners[share, k], np.uint32) for k in range(3)])
+                                    ids.shape[1], [to_device(mi.UInt32, corners[share, k], np.uint32) for k in range(3)])
             q = rest[share]
             img[q] = _shade(shade_fn, sensor, x[q] + 0.5, y[q] + 0.5, size, shared)
         own = rest[~share]

@@ -5,7 +5,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from . import indirect_pass, one_bounce, scene_data
+from . import cut, indirect_pass, one_bounce, scene_data
 from .visibility import LIGHT_MODES, RECEIVER_MODES
 
 log = logging.getLogger("sgreflect")
@@ -239,7 +239,7 @@ def make_integrator_class():
             """The pixel pass with cuts every ``cut_spacing`` pixels, or None (a cut per pixel)."""
             if self.opts["cut_spacing"] == 1 or not self.data.n_roots:
                 return None
-            cap = max(self.opts["max_cut"], self.data.n_roots) + 1
+            cap = cut.record_capacity(self.opts["max_cut"], self.data.n_roots)
             return indirect_pass.SharedCutPass(self.opts["cut_spacing"], cap, self.data.leaf_first)
 
         @staticmethod

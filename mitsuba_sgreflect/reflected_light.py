@@ -69,6 +69,15 @@ def _np(x):
     return a.T if a.ndim == 2 else a
 
 
+def reflected_power(areas, diffuse, lobe_amplitude, lobe_sharpness):
+    """Power (N,) each reflector triangle sends out (numpy, mean over RGB): its area times pi
+    times the diffuse radiance (N, 2 sides, 3), plus each lobe's amplitude (N, S, 3) times its
+    integral 2 pi / lambda (1 - exp(-2 lambda))."""
+    lam = np.maximum(lobe_sharpness, 1e-6)
+    lobes = (lobe_amplitude.mean(axis=2) * 2 * np.pi / lam * -np.expm1(-2 * lam)).sum(axis=1)
+    return areas * (np.pi * diffuse.mean(axis=2).sum(axis=1) + lobes)
+
+
 def transmission(cos_theta, diffuse_eta):
     """Fresnel transmission 1 - F(cos) through a plastic's coating; 1 where diffuse_eta == 0."""
     eta = dr.select(diffuse_eta > 0, diffuse_eta, 1.5)

@@ -72,6 +72,7 @@ class SceneData:
     n_slots: object = None
     buffers: dict = field(default_factory=dict)
     leaf_first: object = None    # numpy (E,): first leaf position of each element (tree.leaf_spans)
+    radiance_scale: float = 0.0  # a typical one-bounce radiance (``_radiance_scale``)
     stats: dict = field(default_factory=dict)
 
 
@@ -254,7 +255,8 @@ def prepare(scene, settings: Settings) -> SceneData:
              len(tree.roots), M, stats['tree_depth'], build_s)
     return SceneData(effects=effects, receiver_visibility=receiver_visibility, n_triangles=dr.opaque(mi.UInt32, N), n_loose=dr.opaque(mi.UInt32, n_loose),
                      n_roots=len(tree.roots), n_slots=dr.opaque(mi.UInt32, S), buffers=b,
-                     leaf_first=leaf_first, stats=stats)
+                     leaf_first=leaf_first, stats=stats,
+                     radiance_scale=_radiance_scale(tris.areas[order], refl.diffuse[order], amplitude, sharpness, diag))
 
 
 def _receiver_visibility(scene, settings, tris, tree, diffuse, lobe_amplitude, lobe_sharpness, diag):
@@ -284,6 +286,14 @@ def _receiver_table(keys, table):
             full[key] = arr[idx]
         out['mat_' + name] = to_device(mi.Float, full)
     return out
+
+
+def _radiance_scale(areas, diffuse, lobe_amplitude, lobe_sharpness, diag):
+    """A typical one-bounce radiance: that of a white diffuse receiver lit by all the reflectors'
+    power (``reflected_light.reflected_power``) from half the scene's diagonal away,
+    P / (pi^2 (diag / 2)^2). Scales with the lights and the geometry as the image does."""
+    power = reflected_light.reflected_power(areas, diffuse, lobe_amplitude, lobe_sharpness).sum()
+    return float(power / (np.pi ** 2 * max(0.5 * diag, 1e-30) ** 2))
 
 
 def _scene_diagonal(scene):

@@ -66,20 +66,20 @@ def test_merge_is_the_finest_common_refinement():
     sc = _ball_scene(12)
     integ = mi.load_dict({"type": "sgreflect", "direct": False})
     integ.prepare(sc)
-    data, n, cap = integ.data, 144, 1001
+    data, n = integ.data, 144
     y, x = (a.ravel() for a in np.mgrid[0:12, 0:12])
     ray, _ = indirect_pass._rays(sc.sensors()[0], x + 0.5, y + 0.5, (12, 12))
-    record = cut.CutRecord(dr.zeros(mi.UInt32, n * cap), dr.zeros(mi.UInt32, n), cap)
+    record = cut.CutRecord.empty(n, cut.record_capacity(1000, data.n_roots))
     own, _, _, valid, own_size = integ._shade_indirect(sc, ray, cuts=record)
-    dr.eval(own, record.ids, record.size)
-    size = np.asarray(record.size.numpy(), np.int64)
+    dr.eval(own, own_size)
+    ids, size = record.selected()
     valid = np.asarray(valid.numpy())
     assert np.array_equal(size[valid], np.asarray(own_size.numpy(), np.int64)[valid])
-    ids = cut_points.sort_by_leaf(np.asarray(record.ids.numpy(), np.int64).reshape(n, cap), size, data.leaf_first)
+    ids = cut_points.sort_by_leaf(ids, size, data.leaf_first)
     first, last = data.leaf_first, np.asarray(data.buffers["elem_last_leaf"].numpy(), np.int64)
 
     def shade(rows):
-        shared = cut.SharedCuts(to_device(mi.UInt32, ids, np.uint32), to_device(mi.UInt32, size, np.uint32), cap,
+        shared = cut.SharedCuts(to_device(mi.UInt32, ids, np.uint32), to_device(mi.UInt32, size, np.uint32), ids.shape[1],
                                 [to_device(mi.UInt32, r, np.uint32) for r in rows])
         L, _, _, _, count = integ._shade_indirect(sc, ray, cuts=shared)
         return np.asarray(L.numpy()).reshape(3, -1).T, np.asarray(count.numpy())
@@ -103,6 +103,34 @@ def test_merge_is_the_finest_common_refinement():
                 finest[span] = np.where(better, e, finest[span])
         assert count[k] == n_loose + len(np.unique(finest)), k
     assert np.isfinite(L_mix).all() and (L_mix >= 0).all()
+
+
+@pytest.mark.parametrize("max_cut", [8, 40])
+def test_a_cut_the_budget_binds_covers_every_leaf_once_within_the_budget(max_cut):
+    """At cut_error 0.0005 the budget binds and the traversal ends above its first level: the cut
+    recovered from the record (what every level holds, filtered to the level it ended at) still
+    holds every leaf position exactly once, has the size the traversal counted, and fits max_cut."""
+    sc = _ball_scene(8)
+    integ = mi.load_dict({"type": "sgreflect", "direct": False, "cut_error": 0.0005, "max_cut": max_cut})
+    integ.prepare(sc)
+    data, n = integ.data, 64
+    y, x = (a.ravel() for a in np.mgrid[0:8, 0:8])
+    ray, _ = indirect_pass._rays(sc.sensors()[0], x + 0.5, y + 0.5, (8, 8))
+    record = cut.CutRecord.empty(n, cut.record_capacity(max_cut, data.n_roots))
+    _, _, _, valid, own_size = integ._shade_indirect(sc, ray, cuts=record)
+    ids, size = record.selected()
+    valid = np.asarray(valid.numpy()) & (size > 0)
+    assert valid.sum() > n // 4 and (record.level.numpy()[valid] > 0).mean() > 0.5
+    assert np.array_equal(size[valid], np.asarray(own_size.numpy(), np.int64)[valid] - data.stats["loose_triangles"])
+    assert size.max() <= max_cut
+    first, last = data.leaf_first, np.asarray(data.buffers["elem_last_leaf"].numpy(), np.int64)
+    positions = last[data.buffers["roots"].numpy()].max() + 1
+    for k in np.nonzero(valid)[0]:
+        c = ids[k, :size[k]]
+        hits = np.zeros(positions, int)
+        for e in c:
+            hits[first[e]:last[e] + 1] += 1
+        assert (hits == 1).all(), k
 
 
 @pytest.fixture(scope="module")

@@ -292,11 +292,6 @@ def test_a_budget_smaller_than_the_threshold_asks_for_is_shared(cornell):
         assert all(b <= a * 1.05 + 1e-4 for a, b in zip(errors, errors[1:])), errors
 
 
-@pytest.mark.xfail(strict=True, reason="issue 3, open: where max_cut binds, the budget's split between "
-                   "subtrees by estimated need can accept a node whose bound is unbounded (the receiver "
-                   "in a wall's corner) while budget goes unused elsewhere; 0.0005 gives rel L1 0.0081 "
-                   "against 0.0069 at 0.002 with the trees in scene_order's order (the order Mitsuba's "
-                   "parallel loading used to give, by chance, was 2.6 % worse)")
 def test_a_lower_cut_error_than_the_budget_allows_is_not_worse(cornell):
     scene, base, brute = cornell
     by_error = [relative_l1(render(scene, {**base, "cut_error": t}, spp=1), brute) for t in (0.002, 0.0005)]

@@ -27,7 +27,7 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from .. import geometry, scene_order
+from .. import geometry, reflected_light, scene_order
 from ..device_arrays import to_device
 
 log = logging.getLogger("sgreflect")
@@ -117,12 +117,9 @@ def place_vpls(tris, weights, count, lift, rng):
 
 
 def placement_weights(areas, diffuse, lobe_amplitude, lobe_sharpness):
-    """VPL weights (N,): AREA_SHARE by area, the rest by reflected power (the diffuse radiance
-    (N, 2, 3) times pi, plus each lobe's amplitude (N, S, 3) times its integral 2 pi / lambda
-    (1 - exp(-2 lambda)), times the area)."""
-    lam = np.maximum(lobe_sharpness, 1e-6)
-    lobes = (lobe_amplitude.mean(axis=2) * 2 * np.pi / lam * -np.expm1(-2 * lam)).sum(axis=1)
-    power = areas * (np.pi * diffuse.mean(axis=2).sum(axis=1) + lobes)
+    """VPL weights (N,): AREA_SHARE by area, the rest by reflected power
+    (``reflected_light.reflected_power``)."""
+    power = reflected_light.reflected_power(areas, diffuse, lobe_amplitude, lobe_sharpness)
     share = lambda w: w / w.sum() if w.sum() > 0 else np.full(len(w), 1.0 / len(w))
     return AREA_SHARE * share(areas) + (1 - AREA_SHARE) * share(power)
 
