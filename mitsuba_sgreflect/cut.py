@@ -32,20 +32,21 @@ at most ``max_cut`` elements. Where the budget binds, a global priority queue (r
 largest error first) would stop at a cut whose elements' errors all lie below a threshold higher
 than cut_error's; a per-lane heap does not vectorise. The traversal here is depth first (the
 child with the larger error first) and selects, in one pass, the cuts of LEVELS nested
-thresholds, cut_error x estimate x ``LEVEL_SCALES[j]``: at level j a node is refined where its
-error exceeds that threshold and all its ancestors are refined at j, so each level's cut refines
-the next one's. It refines at the lowest level whose cut has room for two more elements,
-counting one for each subtree still to be visited inside that level's cut; where it has none,
-it goes up to the lowest level that has (the top level accepts where even it has none), and
-never comes down. Every element it visits is added to the light and size of each level whose
-cut holds it; the receiver's light is that of the level it ended at. So the cut is a
-largest-error-first cut up to a factor 2 in the threshold, and a ``cut_error`` lower than the
-budget allows selects the same thresholds, shifted by whole levels, up to how the running
-estimate differs along the way (measured, ``benchmarks/cut_knobs.py``: the Cornell box's image
-at cut_error 0.0005 is as close to brute force as at 0.002, where the depth-first split of the
-budget by estimated need, before, made it 40 % worse; on a band of 2e4 triangles with max_cut
-300, 0.002 is still 21 % worse than 0.01). What it costs: the visits at the levels below the one
-it ends at (up to 7 times max_cut, ``record_capacity``).
+thresholds, cut_error x estimate and the powers of two above it (``_levels_refined``): at level
+j a node is refined where its error exceeds that threshold and all its ancestors are refined at
+j, so each level's cut refines the next one's. It refines at the lowest level whose cut has room
+for two more elements, counting one for each subtree still to be visited inside that level's
+cut; where it has none, it goes up to the lowest level that has (the top level accepts where
+even it has none), and never comes down. Every element it visits is added to the light and size
+of each level whose cut holds it; the receiver's light is that of the level it ended at. So the
+cut is a largest-error-first cut up to a factor 2 in the threshold, and as the powers of two are
+the same for every cut_error, a cut_error lower than the budget allows selects the same
+threshold, up to how the running estimate differs along the way (measured,
+``benchmarks/cut_knobs.py``: the Cornell box's image at cut_error 0.0005 is as close to brute
+force as at 0.002, where the depth-first split of the budget by estimated need, before, made it
+40 % worse; with thresholds cut_error x 2^j instead, 0.01 -> 0.002 on a band of 2e4 triangles at
+max_cut 300 was 21 % worse, as the two grids interleave). What it costs: the visits at the levels
+below the one it ends at (up to 7 times max_cut, ``record_capacity``).
 Leaves are evaluated exactly by ``one_bounce``. The traversal (see ``tree_radiance``) vectorises
 where a priority queue would not: all lanes step together, each on its own node.
 """
@@ -72,24 +73,27 @@ OMEGA_INSIDE = 1e30
 #: (``scene_data._radiance_scale``) is held to the absolute error of one that bright: its light
 #: is not worth a cut of max_cut elements (a band's dark floor spent it on 1e-9 of light).
 DARK_FRACTION = 1e-3
-#: The cut is selected at once at nested thresholds cut_error x the running estimate x these
-#: (LEVELS of them, at most 15: a level is kept in 4 bits); the image takes the lowest level whose
-#: cut fits ``max_cut``. Steps of 2, then of 16 up to 2^20, as a receiver near a reflector can have
-#: nodes whose bound is 1e5 times its light.
-LEVEL_SCALES = [2.0 ** j for j in range(8)] + [2.0 ** 8 * 16.0 ** j for j in range(4)]
-LEVELS = len(LEVEL_SCALES)
+#: The cut is selected at once at this many nested thresholds (at most 15: a level is kept in 4
+#: bits): cut_error x the running estimate, then 2^k x the estimate for the 14 powers of two
+#: above cut_error, the same grid for every cut_error (``_levels_refined``); the image takes the
+#: lowest level whose cut fits ``max_cut``.
+LEVELS = 15
 
 
 def _mean(c):
     return (c.x + c.y + c.z) * (1.0 / 3.0)
 
 
-def _levels_refined(err, threshold):
-    """Levels j (UInt32, 0 .. LEVELS) at which a node of error `err` is refined: those whose
-    threshold, threshold x 2^j, it exceeds (all for an unbounded error, none for 0)."""
-    q = mi.UInt32(0)
-    for j in range(LEVELS):
-        q += dr.select(err > threshold * LEVEL_SCALES[j], mi.UInt32(1), mi.UInt32(0))
+def _levels_refined(err, scale, cut_error):
+    """Levels (UInt32, 0 .. LEVELS) at which a node of error `err` is refined, for a receiver whose
+    estimate is `scale`: level 0's threshold is cut_error x scale, level j's 2^(k + j) x scale
+    with 2^k <= cut_error < 2^(k + 1) (all levels for an unbounded error, none for 0). The grid of
+    powers of two is the same for every cut_error, so where the budget binds a lower cut_error
+    can select the same threshold, never a coarser one."""
+    grid = dr.exp2(dr.floor(dr.log2(cut_error))) * scale
+    q = dr.select(err > cut_error * scale, mi.UInt32(1), mi.UInt32(0))
+    for j in range(1, LEVELS):
+        q += dr.select(err > grid * float(2 ** j), mi.UInt32(1), mi.UInt32(0))
     return q
 
 
@@ -506,7 +510,7 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
             need = on & ~known & (q_up > cur)       # a pending child (or the root) just reached: estimate it
             v_new, err_new = estimate(e, need, L_est)
             v, err = dr.select(need, v_new, v), dr.select(need, err_new, err)
-            q = dr.minimum(_levels_refined(err, cut_error * dr.maximum(_mean(L_est), dark)), q_up)
+            q = dr.minimum(_levels_refined(err, dr.maximum(_mean(L_est), dark), cut_error), q_up)
             # refining e turns one element into at least two: where the current level's cut has no
             # room for that, go up to the lowest level that has (the top one refines no further)
             counts = cuts[1]
