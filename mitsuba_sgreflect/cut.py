@@ -84,17 +84,22 @@ def _mean(c):
     return (c.x + c.y + c.z) * (1.0 / 3.0)
 
 
-def _levels_refined(err, scale, cut_error):
+def _levels_refined(err, scale, cut_error, power):
     """Levels (UInt32, 0 .. LEVELS) at which a node of error `err` is refined, for a receiver whose
-    estimate is `scale`: level 0's threshold is cut_error x scale, level j's 2^(k + j) x scale
-    with 2^k <= cut_error < 2^(k + 1) (all levels for an unbounded error, none for 0). The grid of
-    powers of two is the same for every cut_error, so where the budget binds a lower cut_error
-    can select the same threshold, never a coarser one."""
-    grid = dr.exp2(dr.floor(dr.log2(cut_error))) * scale
+    estimate is `scale`: level 0's threshold is cut_error x scale, level j's 2^j power x scale,
+    with power = 2^k <= cut_error < 2^(k + 1) (``_grid_power``; all levels for an unbounded error,
+    none for 0). The grid of powers of two is the same for every cut_error, so where the budget
+    binds a lower cut_error can select the same threshold, never a coarser one."""
+    grid = power * scale
     q = dr.select(err > cut_error * scale, mi.UInt32(1), mi.UInt32(0))
     for j in range(1, LEVELS):
         q += dr.select(err > grid * float(2 ** j), mi.UInt32(1), mi.UInt32(0))
     return q
+
+
+def _grid_power(cut_error):
+    """The largest power of two at most cut_error (0 for 0): the base of ``_levels_refined``'s grid."""
+    return dr.exp2(dr.floor(dr.log2(cut_error)))
 
 
 def _pick(values, k):
@@ -407,20 +412,22 @@ class CutRecord:
                    dr.zeros(mi.UInt32, lanes), cap)
 
     def selected(self):
-        """(ids (lanes, width) uint32, counts (lanes,)): each lane's cut, its first counts[k]
+        """(ids (lanes, width) uint32, counts (lanes,), lost): each lane's cut, its first counts[k]
         entries (in traversal order; then padding, as wide as the largest cut). A lane that
-        visited more than cap elements lost some and gets no cut (count 0)."""
+        visited more than cap elements lost some and gets no cut (count 0); `lost` is how many
+        did."""
         dr.eval(self.ids, self.levels, self.size, self.level)
         ids = self.ids.numpy().reshape(-1, self.cap)
         levels = self.levels.numpy().reshape(-1, self.cap)
         size, level = self.size.numpy(), self.level.numpy()[:, None]
+        overflowed = size > self.cap
         keep = ((np.arange(self.cap)[None, :] < size[:, None]) & ((levels & 0xFF) <= level) & (level < (levels >> 8))
-                & (size <= self.cap)[:, None])
+                & ~overflowed[:, None])
         counts = keep.sum(axis=1)
         rows, cols = np.nonzero(keep)
         out = np.zeros((len(size), max(1, counts.max(initial=0))), np.uint32)
         out[rows, np.cumsum(keep, axis=1, dtype=np.int32)[rows, cols] - 1] = ids[rows, cols]
-        return out, counts
+        return out, counts, int(overflowed.sum())
 
 
 def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, visibility, record=None):
@@ -450,6 +457,7 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
     zero = dr.select(active, mi.UInt32(0), mi.UInt32(0))
     top = mi.UInt32(LEVELS - 1)
     dark = dr.opaque(mi.Float, DARK_FRACTION * data.radiance_scale)
+    power = _grid_power(cut_error)
 
     def nothing_yet(L_est):
         """Where the running estimate is 0 (``_estimate_and_error``'s take_hidden)."""
@@ -510,7 +518,7 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
             need = on & ~known & (q_up > cur)       # a pending child (or the root) just reached: estimate it
             v_new, err_new = estimate(e, need, L_est)
             v, err = dr.select(need, v_new, v), dr.select(need, err_new, err)
-            q = dr.minimum(_levels_refined(err, dr.maximum(_mean(L_est), dark), cut_error), q_up)
+            q = dr.minimum(_levels_refined(err, dr.maximum(_mean(L_est), dark), cut_error, power), q_up)
             # refining e turns one element into at least two: where the current level's cut has no
             # room for that, go up to the lowest level that has (the top one refines no further)
             counts = cuts[1]

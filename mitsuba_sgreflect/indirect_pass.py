@@ -230,7 +230,7 @@ class SharedCutPass:
             c = slice(k, k + chunk)
             record = cut.CutRecord.empty(len(gx[c]), self.cap)
             img[gy[c] * w + gx[c]] = _shade(shade_fn, sensor, gx[c] + 0.5, gy[c] + 0.5, size, record)
-            parts.append(record.selected() + (int((record.size.numpy() > self.cap).sum()),))
+            parts.append(record.selected())
         width = max(p[0].shape[1] for p in parts)
         ids = np.concatenate([np.pad(p[0], ((0, 0), (0, width - p[0].shape[1]))) for p in parts])
         counts = np.concatenate([p[1] for p in parts])

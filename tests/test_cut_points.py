@@ -72,7 +72,7 @@ def test_merge_is_the_finest_common_refinement():
     record = cut.CutRecord.empty(n, cut.record_capacity(1000, data.n_roots))
     own, _, _, valid, own_size = integ._shade_indirect(sc, ray, cuts=record)
     dr.eval(own, own_size)
-    ids, size = record.selected()
+    ids, size, _ = record.selected()
     valid = np.asarray(valid.numpy())
     assert np.array_equal(size[valid], np.asarray(own_size.numpy(), np.int64)[valid])
     ids = cut_points.sort_by_leaf(ids, size, data.leaf_first)
@@ -118,7 +118,7 @@ def test_a_cut_the_budget_binds_covers_every_leaf_once_within_the_budget(max_cut
     ray, _ = indirect_pass._rays(sc.sensors()[0], x + 0.5, y + 0.5, (8, 8))
     record = cut.CutRecord.empty(n, cut.record_capacity(max_cut, data.n_roots))
     _, _, _, valid, own_size = integ._shade_indirect(sc, ray, cuts=record)
-    ids, size = record.selected()
+    ids, size, _ = record.selected()
     valid = np.asarray(valid.numpy()) & (size > 0)
     assert valid.sum() > n // 4 and (record.level.numpy()[valid] > 0).mean() > 0.5
     assert np.array_equal(size[valid], np.asarray(own_size.numpy(), np.int64)[valid] - data.stats["loose_triangles"])
