@@ -282,7 +282,7 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
     spp = compare.scene_spp(scene)
     probe = sgreflect("spp", spp, {}, spp)
     if settings.balance:
-        probe_ind = renders[-1][1]         # the probe's time includes a direct pass at spp
+        probe_ind = renders[-1][1]
         spp, run.direct_note = compare.balanced_spp(
             scene, mi.load_dict({"type": "sgreflect"}), spp, probe["time_s"],
             compare.relative_mse(ref.image - ref.indirect + probe_ind, ref.image), ref.image)

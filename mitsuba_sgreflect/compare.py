@@ -272,10 +272,11 @@ def direct_noise(scene, integ, spp, ref):
     return seconds, relative_mse(ref + first - second, ref) / 2    # (first - second)² over ref² + eps
 
 
-def balanced_spp(scene, integ, spp, indirect_s, indirect_rel_mse, ref, max_factor=64):
+def balanced_spp(scene, integ, spp, probe_s, indirect_rel_mse, ref, max_factor=64):
     """spp for sgreflect's direct pass at which its time x full-image error is lowest, and a note.
 
-    The indirect pass is noise-free and costs T_i = ``indirect_s`` seconds; the direct pass is
+    ``probe_s``: the warm time of sgreflect's image at ``spp``. The indirect pass is noise-free
+    and costs T_i = ``probe_s`` minus the direct pass's time at ``spp``; the direct pass is
     Mitsuba's Monte Carlo: at n spp it costs about t n / spp and adds V spp / n to the relative
     MSE (t and V from ``direct_noise`` at ``spp``). The product (T_i + t n / spp)(E_i + V spp / n)
     is lowest at n = spp sqrt(T_i V / (t E_i)), where the direct pass's share of the time equals
@@ -284,6 +285,7 @@ def balanced_spp(scene, integ, spp, indirect_s, indirect_rel_mse, ref, max_facto
     ``spp``, between ``spp`` and ``max_factor`` times it.
     """
     direct_s, noise = direct_noise(scene, integ, spp, ref)
+    indirect_s = max(probe_s - direct_s, 1e-6)
     best = np.sqrt(indirect_s * noise / (max(direct_s, 1e-6) * max(indirect_rel_mse, 1e-30)))
     factor = 2 ** int(np.clip(np.round(np.log2(max(best, 1e-30))), 0, np.log2(max_factor)))
     note = (f"direct pass at {spp * factor} spp: at {spp} spp it took {direct_s:.3f} s and added "
@@ -294,11 +296,14 @@ def balanced_spp(scene, integ, spp, indirect_s, indirect_rel_mse, ref, max_facto
 def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True, balance=True):
     """Render ``scene_path`` with its own integrator and with Mitsuba's ``path`` and measure both.
 
-    Steps: references ``path`` md3 and md2 at ``ref_spp`` (cached, see ``reference``); when the
-    scene's integrator is sgreflect (has ``properties()``), its indirect part alone
-    (``direct=False``) and, with ``balance``, the direct pass's spp from ``balanced_spp`` instead
-    of the scene's (its note goes under the table); the scene's integrator twice (compile, then
-    warm timing); ``path`` md3 (and md2 with the same seeds, for its indirect part) for the warm
+    Steps: references ``path`` md3 and md2 at ``ref_spp`` (cached, see ``reference``); the
+    scene's integrator at its spp (compile); when it is sgreflect (has ``properties()``) and
+    with ``balance``, once more (its indirect part: the image minus its direct pass, the same
+    seeded Monte Carlo) to choose the direct pass's spp from ``balanced_spp`` instead of the
+    scene's (its note goes under the table); the scene's integrator at that spp (warm timing;
+    its indirect part, as before, for the indirect metrics: the cut's threshold counts the
+    direct light where the image holds it, so the indirect light alone would be another
+    image); ``path`` md3 (and md2 with the same seeds, for its indirect part) for the warm
     sgreflect time (``equal_time_render``).
     ``params`` are XML substitutions. Returns a ``Comparison``.
     """
@@ -318,16 +323,24 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
     has_props = hasattr(integ, "properties")
     own_name = "sgreflect" if has_props else f"scene integrator ({integ.class_name()})"
     own_ind, notes = None, []
+    _, first_s = timed_render(scene, spp=spp)                  # compile (and pre-render)
+    compile_s = None
     if has_props:
-        ind_integ = mi.load_dict({**integ.properties(), "direct": False})
-        timed_render(scene, ind_integ)                         # compile (and pre-render)
-        own_ind, ind_s = timed_render(scene, ind_integ)
+        direct = mi.load_dict({**integ.properties(), "indirect": False})
+
+        def indirect_part(img, n):
+            """The indirect light in sgreflect's image `img` (n spp, seed 0): the image minus its
+            direct pass, the same seeded Monte Carlo (``indirect: false``)."""
+            return img - timed_render(scene, direct, spp=n)[0]
         if balance:
-            spp, note = balanced_spp(scene, integ, spp, ind_s,
-                                     relative_mse(ref2.image + own_ind, ref3.image), ref3.image)
+            probe, probe_s = timed_render(scene, spp=spp)      # the indirect pass and a direct pass at spp
+            compile_s = first_s - probe_s
+            spp, note = balanced_spp(scene, integ, spp, probe_s,
+                                     relative_mse(ref2.image + indirect_part(probe, spp), ref3.image), ref3.image)
             notes.append(note)
-    _, first_s = timed_render(scene, spp=spp)
     own, warm_s = timed_render(scene, spp=spp)
+    if has_props:
+        own_ind = indirect_part(own, spp)
     steps.update()
 
     path3 = mi.load_dict({"type": "path", "max_depth": 3})
@@ -348,7 +361,8 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
     res.rows = [
         dict(method=f"reference path md3{' (cached)' if ref3.cached else ''}", spp=ref_spp,
              time_s=ref3.time_s),
-        dict(method=own_name, spp=spp, time_s=warm_s, compile_s=max(first_s - warm_s, 0.0),
+        dict(method=own_name, spp=spp, time_s=warm_s,
+             compile_s=max(first_s - warm_s if compile_s is None else compile_s, 0.0),
              **metrics(own, ref3.image, own_ind, ref_ind)),
         dict(method="path md3, equal time", spp=eq_spp, time_s=eq.time_s,
              **metrics(eq3, ref3.image, eq_ind, ref_ind)),

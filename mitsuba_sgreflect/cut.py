@@ -26,9 +26,10 @@ directions toward its bounding box (axis a_b, half-angle beta_b):
   is unbounded around it, for nothing.
 
 The cut refines a node while its error exceeds ``cut_error`` times the running estimate of the
-receiver's total (Lightcuts' criterion, with the sum of all roots' estimates as the start; the
-estimate is taken at least DARK_FRACTION of the scene's typical one-bounce radiance) and holds
-at most ``max_cut`` elements. Where the budget binds, a global priority queue (refine the
+receiver's total (Lightcuts' criterion, with the sum of all roots' estimates as the start; where
+the image holds the direct light too, the receiver's direct light is added, ``direct_estimate``,
+as Lightcuts takes the pixel's total; the estimate is taken at least DARK_FRACTION of the
+scene's typical one-bounce radiance) and holds at most ``max_cut`` elements. Where the budget binds, a global priority queue (refine the
 largest error first) would stop at a cut whose elements' errors all lie below a threshold higher
 than cut_error's; a per-lane heap does not vectorise. The traversal here is depth first (the
 child with the larger error first) and selects, in one pass, the cuts of LEVELS nested
@@ -430,11 +431,13 @@ class CutRecord:
         return out, counts, int(overflowed.sum())
 
 
-def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, visibility, record=None):
+def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, visibility, direct, record=None):
     """Add to L (Color3f, the loose triangles' light) the light of a cut through every tree.
 
     leaf(t, active) -> Color3f is the exact light of triangle t. Returns (L, elements in the cut).
-    With a ``CutRecord``, each lane also writes what it visits there.
+    direct (Float): the receivers' direct light (``direct_estimate``; 0 where the image holds only
+    the one-bounce light), added to the running estimate in the threshold. With a
+    ``CutRecord``, each lane also writes what it visits there.
 
     The cuts of all LEVELS levels are selected in one depth-first traversal (see the module's
     docstring). Per lane: the level it refines at (``cur``, never lowered), and per level the light
@@ -518,7 +521,7 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
             need = on & ~known & (q_up > cur)       # a pending child (or the root) just reached: estimate it
             v_new, err_new = estimate(e, need, L_est)
             v, err = dr.select(need, v_new, v), dr.select(need, err_new, err)
-            q = dr.minimum(_levels_refined(err, dr.maximum(_mean(L_est), dark), cut_error, power), q_up)
+            q = dr.minimum(_levels_refined(err, dr.maximum(_mean(L_est) + direct, dark), cut_error, power), q_up)
             # refining e turns one element into at least two: where the current level's cut has no
             # room for that, go up to the lowest level that has (the top one refines no further)
             counts = cuts[1]

@@ -105,8 +105,9 @@ def make_integrator_class():
          * - cut_error
            - |float|
            - A cut through the reflector tree stops refining a node once its error bound is below
-             this fraction of the receiver's estimated total; 0 refines to every triangle (brute
-             force). (Default: 0.01)
+             this fraction of the receiver's estimated total (its one-bounce light, plus its
+             direct light where ``direct`` is on); 0 refines to every triangle (brute force).
+             (Default: 0.01)
          * - max_cut
            - |int|
            - Largest cut per receiver, in tree nodes and triangles. (Default: 1000)
@@ -258,7 +259,8 @@ def make_integrator_class():
             valid = mi.Bool(active) & si.is_valid()
             rec, on = one_bounce.receiver(si, self.data.buffers, valid)
             L, size = one_bounce.indirect(scene, si, self.data, rec, on, self.opts["pieces"],
-                                          self.data.receiver_visibility, self._cut_error, self._max_cut, cuts)
+                                          self.data.receiver_visibility, self._cut_error, self._max_cut, cuts,
+                                          with_direct=self.opts["direct"])
             shape = dr.select(valid, dr.reinterpret_array(mi.UInt32, si.shape), 0xFFFFFFFF)
             return L, shape, dr.select(valid, si.n, 0.0), valid, size
 

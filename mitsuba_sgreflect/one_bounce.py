@@ -49,7 +49,7 @@ from types import SimpleNamespace
 import drjit as dr
 import mitsuba as mi
 
-from . import cut, kernel_function, lobe_energy, sg, triangle
+from . import cut, direct_estimate, kernel_function, lobe_energy, sg, triangle
 from .reflected_light import held_blend, lobe_shape_factor, outgoing_factor, shape_factor, transmission
 from .visibility import raytrace, receiver as receiver_visibility
 
@@ -453,11 +453,13 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
     return L
 
 
-def indirect(scene, si, data, rec, active, pieces, visibility, cut_error, max_cut, cuts=None):
+def indirect(scene, si, data, rec, active, pieces, visibility, cut_error, max_cut, cuts=None, with_direct=False):
     """One-bounce radiance at the receivers (Color3f) and the number of elements evaluated per
     receiver (Float): every loose triangle exactly, then through each reflector tree a cut of
     the receiver's own (``cut.tree_radiance``; ``cuts`` may be a ``cut.CutRecord`` to keep it)
-    or, with ``cuts`` a ``cut.SharedCuts``, the merge of three cuts selected elsewhere."""
+    or, with ``cuts`` a ``cut.SharedCuts``, the merge of three cuts selected elsewhere.
+    with_direct: the image holds the direct light too, so the cut's threshold is taken against
+    the receiver's direct light (``direct_estimate``) plus its one-bounce light."""
     def leaf(t, act):       # a function of its own in the kernel (``kernel_function``)
         return kernel_function.call(lambda si, rec, t, active: triangle_radiance(scene, si, data, rec, t, active,
                                                                                  pieces, visibility),
@@ -472,7 +474,8 @@ def indirect(scene, si, data, rec, active, pieces, visibility, cut_error, max_cu
         if isinstance(cuts, cut.SharedCuts):
             L, size = cut.merged_cut_radiance(scene, si, data, rec, L, leaf, active, visibility, cuts)
         else:
+            direct = direct_estimate.direct_light(scene, si, active) if with_direct else mi.Float(0.0)
             L, size = cut.tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, visibility,
-                                        cuts)
+                                        direct, cuts)
         count += size
     return L, count

@@ -41,10 +41,13 @@ def test_direct_agrees_with_path_depth_2():
 
 
 def test_full_image_is_direct_plus_indirect():
+    # brute force: with a tree, the cut's threshold counts the direct light where the image holds
+    # it (test_tree.py), so the indirect light alone would be another image
     scene = mi.load_dict(plane_and_panel(rough_conductor(0.2)))
-    full = render(scene, {"type": "sgreflect"}, spp=8)      # Mitsuba's direct pass + the indirect pass
-    d = render(scene, {"type": "sgreflect", "indirect": False}, spp=8)
-    i = render(scene, {"type": "sgreflect", "direct": False}, spp=8, seed=17)   # deterministic
+    brute = {"type": "sgreflect", "tree_threshold": 10 ** 9}
+    full = render(scene, brute, spp=8)      # Mitsuba's direct pass + the indirect pass
+    d = render(scene, {**brute, "indirect": False}, spp=8)
+    i = render(scene, {**brute, "direct": False}, spp=8, seed=17)   # deterministic
     assert np.allclose(full, d + i, atol=1e-5)
 
 

@@ -296,3 +296,22 @@ def test_a_lower_cut_error_than_the_budget_allows_is_not_worse(cornell):
     scene, base, brute = cornell
     by_error = [relative_l1(render(scene, {**base, "cut_error": t}, spp=1), brute) for t in (0.002, 0.0005)]
     assert by_error[1] <= by_error[0] * 1.05 + 1e-4, by_error
+
+
+def test_with_the_direct_light_in_the_image_the_cut_is_held_to_the_full_radiance(ball):
+    """With ``direct`` on, the cut's threshold is cut_error times the receiver's direct plus
+    one-bounce light (``direct_estimate``), as Lightcuts takes it against the pixel's total: on
+    the lit floor the cuts shrink, and the image stays within cut_error of brute force relative
+    to the full image. The image's indirect part is the image minus its direct pass (the same
+    seeded Monte Carlo)."""
+    sc, base, brute = ball
+    integ = mi.load_dict({**base, "direct": True})
+    img = render(sc, integ, 1)
+    direct = render(sc, {**base, "direct": True, "indirect": False}, 1)
+    sizes_full, sizes_indirect = integ.cut_size_image(sc), mi.load_dict(base).cut_size_image(sc)
+    seen = sizes_indirect > 0
+    assert sizes_full[seen].mean() < 0.8 * sizes_indirect[seen].mean()
+    error = np.abs(img - direct - brute).sum() / (direct + brute).sum()
+    print(f"cut sizes {sizes_full[seen].mean():.1f} against {sizes_indirect[seen].mean():.1f}; "
+          f"rel L1 against brute force of the full image {error:.4f}")
+    assert error < 0.01
