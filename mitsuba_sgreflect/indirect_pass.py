@@ -8,11 +8,17 @@ of a k x k grid of sub-pixel samples (k^2 = ``edge_spp``), the box-filtered valu
 A sub-sample only finds its first hit; its light is interpolated from the shaded pixel centres
 around it on the same piece of surface, and only where there is none (a feature thinner than a
 pixel, a surface seen at a grazing angle or strongly curved) is it shaded, one per cell of a
-4 x 4 grid over the pixel (``_edge_values``). So the sub-samples mostly measure each surface's
+4 x 4 grid over the pixel (``_edge_samples``). So the sub-samples mostly measure each surface's
 share of the pixel: at 16 of them the indirect image of the seminar's sharp triangle had 1.7x
 the rel MSE it has at 64, nearly all of it on the triangle's outline. Camera rays come from the
 sensor itself (``Sensor.sample_ray``), positions relative to the film's crop window as in
 Mitsuba's own pipeline.
+
+The film's reconstruction filter is applied last (``reconstruct``): the pixels' box-filtered
+values are convolved with the filter's weight over each neighbouring pixel, normalised by the
+weight inside the image, as Mitsuba's film normalises its samples' weights. A box filter (the
+shipped scenes') leaves the image as it is; hdrfilm's default, a Gaussian of radius 2 px, spreads
+a silhouette over its neighbours as it does in the direct pass and the path tracer.
 
 With ``cut_spacing`` > 1 (``SharedCutPass``) the pixel centres are shaded in three wavefronts:
 the cut points select their cuts and keep them, the pixels whose grid triangle lies on their own
@@ -32,7 +38,7 @@ from .device_arrays import to_device
 #: Neighbouring pixels whose normals differ by more than this (cosine) mark a crease.
 CREASE_COS = 0.9
 #: An edge sub-sample takes light from a pixel centre at most this many pixel footprints away
-#: (``_edge_values``; a footprint is a pixel's width across the line of sight at the sub-sample's
+#: (``_edge_samples``; a footprint is a pixel's width across the line of sight at the sub-sample's
 #: depth). The quad's centres lie within 1.24 px of a 4 x 4 grid's sub-samples; a surface seen
 #: at a grazing angle spreads a pixel over more of itself, and there the sub-sample is shaded.
 BORROW_REACH = 1.5
@@ -43,7 +49,7 @@ BORROW_COS = 0.99
 #: The sub-samples of an edge pixel that no centre lights are shaded on at most this many per
 #: axis: each cell of a SHADED_PER_AXIS^2 grid over the pixel shades one on each surface, and
 #: the others there copy it. The rest of ``edge_spp`` only measures the surfaces' shares, which
-#: is what a silhouette pixel needs most (``_edge_values``).
+#: is what a silhouette pixel needs most (``_edge_samples``).
 SHADED_PER_AXIS = 4
 
 #: Cut-point record entries (``cut.CutRecord``) held at once: 128 MiB on the device.
@@ -138,18 +144,88 @@ def render(shade_fn, surface_fn, sensor, edge_spp, shared=None):
     img = centres[0].copy()
     k = int(round(np.sqrt(max(edge_spp, 1))))
     edge = edge_pixels(centres[1], centres[2])
+    samples = None
     if k > 1 and edge.any():
-        img[edge] = _edge_values(shade_fn, surface_fn, sensor, centres, edge, k)
+        values, px, py = _edge_samples(shade_fn, surface_fn, sensor, centres, edge, k)
+        img[edge] = values.mean(axis=1)         # a non-finite sub-sample is reported with its pixel below
+        samples = (np.where(np.isfinite(values), values, 0.0).reshape(-1, 3), px, py, k)
+    else:
+        edge[:] = False
     bad = ~np.isfinite(img).all(axis=2)
     if bad.any():
         log.warning("sgreflect: the one-bounce light of %d of %d pixels is not finite and is set to 0 "
                     "(a numerical failure of the SG model: please report the scene)", bad.sum(), bad.size)
         img[bad] = 0.0
-    return img.astype(np.float32)
+    return reconstruct(img, sensor.film().rfilter(), edge, samples).astype(np.float32)
 
 
-def _edge_values(shade_fn, surface_fn, sensor, centres, edge, k):
-    """(m, 3): the box-filtered light of the m `edge` pixels, the mean of k x k sub-samples each.
+#: Points per pixel of the midpoint rule that integrates the reconstruction filter over a pixel.
+FILTER_POINTS = 32
+
+
+def _filter(rfilter, x):
+    """The filter's value (numpy) at offsets x (numpy, pixels)."""
+    values = rfilter.eval(mi.Float(np.ravel(x).astype(np.float32))).numpy()
+    return np.asarray(values, np.float64).reshape(np.shape(x))
+
+
+def filter_weights(rfilter):
+    """(2 r + 1,) weights of a Mitsuba reconstruction filter for the pixel offsets -r .. r: the
+    filter integrated over each pixel (midpoint rule), r the pixels its radius reaches beyond
+    the centre pixel (0 for the box filter)."""
+    r = int(np.ceil(rfilter.radius() - 0.5 - 1e-6))
+    t = np.arange(-r, r + 1)[:, None] + (np.arange(FILTER_POINTS) + 0.5) / FILTER_POINTS - 0.5
+    return _filter(rfilter, t).mean(axis=1)
+
+
+def _convolve(img, weights):
+    """img (h, w, c) convolved with the separable kernel `weights` along both axes, zero outside."""
+    r = len(weights) // 2
+    for axis in (0, 1):
+        n = img.shape[axis]
+        pad = [(0, 0)] * img.ndim
+        pad[axis] = (r, r)
+        padded = np.pad(img, pad)
+        img = sum(wk * np.take(padded, np.arange(k, k + n), axis=axis) for k, wk in enumerate(weights))
+    return img
+
+
+def reconstruct(img, rfilter, edge=None, samples=None):
+    """The film's pixel values (h, w, c) from box-filtered ones `img`, as Mitsuba's film makes
+    them from samples spread uniformly over each pixel: a pixel outside `edge` (h, w bool)
+    spreads its value to its neighbours with the filter integrated over it (``filter_weights``:
+    the light is smooth there); a pixel in `edge` spreads each of its k x k sub-samples
+    (samples = (values (m, c), film positions px, py (m,) in pixels, k)) with the filter's value
+    at it, weight 1/k^2; each pixel divides by the weight it received. A box filter returns img."""
+    weights = filter_weights(rfilter)
+    if len(weights) == 1:
+        return img
+    h, w = img.shape[:2]
+    smooth = np.ones((h, w, 1)) if edge is None else (~edge)[..., None].astype(np.float64)
+    acc = _convolve(img * smooth, weights)
+    norm = _convolve(smooth, weights)[..., 0]
+    if samples is not None:
+        values, px, py, k = samples
+        ix, iy = np.floor(px).astype(np.int64), np.floor(py).astype(np.int64)
+        reach = int(np.ceil(rfilter.radius()))
+        for dy in range(-reach, reach + 1):
+            cy = iy + dy
+            wy = _filter(rfilter, cy + 0.5 - py)
+            for dx in range(-reach, reach + 1):
+                cx = ix + dx
+                wgt = wy * _filter(rfilter, cx + 0.5 - px) / (k * k)
+                on = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h) & (wgt != 0)
+                np.add.at(acc, (cy[on], cx[on]), wgt[on, None] * values[on])
+                np.add.at(norm, (cy[on], cx[on]), wgt[on])
+    out = img.copy()
+    held = np.abs(norm) > 1e-12
+    out[held] = acc[held] / norm[held, None]
+    return out
+
+
+def _edge_samples(shade_fn, surface_fn, sensor, centres, edge, k):
+    """(values (m, k^2, 3), film positions px, py (m k^2,) in pixels): the k x k sub-samples of
+    each of the m `edge` pixels (their mean is the pixel's box-filtered light).
 
     A sub-sample's light is the bilinear interpolation of the four pixel centres around it, over
     those on its own piece of surface (``cut_points.same_surface``; the weights renormalised): the
@@ -201,7 +277,7 @@ def _edge_values(shade_fn, surface_fn, sensor, centres, edge, k):
         value[shaded] = _shade(shade_fn, sensor, px[shaded], py[shaded], (w, h))
         copy = lone[~own]
         value[copy] = value[rep[~own]]
-    return value.reshape(len(ex), k * k, 3).mean(axis=1)
+    return value.reshape(len(ex), k * k, 3), px, py
 
 
 @dataclass

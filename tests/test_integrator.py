@@ -464,7 +464,8 @@ def test_environment_light_is_direct_only_and_reported():
 def test_non_finite_indirect_light_is_reported_and_set_to_zero():
     """The indirect pass's last guard: a NaN or inf from the model is named in a warning, never
     written into the image (and the finite pixels are left alone)."""
-    sensor = mi.load_dict({"type": "perspective", "film": {"type": "hdrfilm", "width": 6, "height": 4}})
+    sensor = mi.load_dict({"type": "perspective", "film": {"type": "hdrfilm", "width": 6, "height": 4,
+                                                           "rfilter": {"type": "box"}}})
 
     def shade(ray, cuts):
         return dr.select(ray.d.x > 0, mi.Color3f(dr.nan, 1.0, dr.inf), mi.Color3f(2.0))
