@@ -323,9 +323,13 @@ class SharedCutPass:
         share &= (counts[corners] > 0).all(axis=1)      # a corner facing away from the camera has no cut
         if share.any():
             ids = cut_points.sort_by_leaf(ids, counts, self.leaf_first)
+            # lanes in order of their largest corner cut: the merge loop runs as long as the
+            # longest lane of each SIMD packet, so lanes of like length share packets
+            order = np.argsort(counts[corners[share]].max(axis=1), kind='stable')
+            mine = corners[share][order]
             shared = cut.SharedCuts(to_device(mi.UInt32, ids, np.uint32), to_device(mi.UInt32, counts, np.uint32),
-                                    ids.shape[1], [to_device(mi.UInt32, corners[share, k], np.uint32) for k in range(3)])
-            q = rest[share]
+                                    ids.shape[1], [to_device(mi.UInt32, mine[:, k], np.uint32) for k in range(3)])
+            q = rest[share][order]
             img[q] = _shade(shade_fn, sensor, x[q] + 0.5, y[q] + 0.5, size, shared)
         own = rest[~share]
         if len(own):
