@@ -29,9 +29,10 @@ The cut refines a node while its error exceeds ``cut_error`` times the running e
 receiver's total (Lightcuts' criterion, with the sum of all roots' estimates as the start; where
 the image holds the direct light too, the receiver's direct light is added, ``direct_estimate``,
 as Lightcuts takes the pixel's total; the estimate is taken at least DARK_FRACTION of the
-scene's typical one-bounce radiance) and holds at most ``max_cut`` elements. Where the budget binds, a global priority queue (refine the
-largest error first) would stop at a cut whose elements' errors all lie below a threshold higher
-than cut_error's; a per-lane heap does not vectorise. The traversal here is depth first (the
+scene's typical one-bounce radiance) and holds at most ``max_cut`` elements. Where the budget
+binds, a global priority queue (refine the largest error first) would stop at a cut whose
+elements' errors all lie below a threshold higher than cut_error's; a per-lane heap does not
+vectorise. The traversal here is depth first (the
 child with the larger error first) and selects, in one pass, the cuts of LEVELS nested
 thresholds, cut_error x estimate and the powers of two above it (``_levels_refined``): at level
 j a node is refined where its error exceeds that threshold and all its ancestors are refined at

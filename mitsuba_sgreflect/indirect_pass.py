@@ -14,9 +14,10 @@ the rel MSE it has at 64, nearly all of it on the triangle's outline. Camera ray
 sensor itself (``Sensor.sample_ray``), positions relative to the film's crop window as in
 Mitsuba's own pipeline.
 
-The film's reconstruction filter is applied last (``reconstruct``): the pixels' box-filtered
-values are convolved with the filter's weight over each neighbouring pixel, normalised by the
-weight inside the image, as Mitsuba's film normalises its samples' weights. A box filter (the
+The film's reconstruction filter is applied last (``reconstruct``), as Mitsuba's film applies it
+to samples spread over each pixel: a smooth pixel's value is spread to its neighbours with the
+filter integrated over it, an edge pixel's sub-samples each with the filter's value at it, and
+each pixel divides by the weight it received. A box filter (the
 shipped scenes') leaves the image as it is; hdrfilm's default, a Gaussian of radius 2 px, spreads
 a silhouette over its neighbours as it does in the direct pass and the path tracer.
 
@@ -144,19 +145,17 @@ def render(shade_fn, surface_fn, sensor, edge_spp, shared=None):
     img = centres[0].copy()
     k = int(round(np.sqrt(max(edge_spp, 1))))
     edge = edge_pixels(centres[1], centres[2])
-    samples = None
+    sub_samples = None                          # (edge, samples) for ``reconstruct``
     if k > 1 and edge.any():
         values, px, py = _edge_samples(shade_fn, surface_fn, sensor, centres, edge, k)
         img[edge] = values.mean(axis=1)         # a non-finite sub-sample is reported with its pixel below
-        samples = (np.where(np.isfinite(values), values, 0.0).reshape(-1, 3), px, py, k)
-    else:
-        edge[:] = False
+        sub_samples = (edge, (np.where(np.isfinite(values), values, 0.0).reshape(-1, 3), px, py, k))
     bad = ~np.isfinite(img).all(axis=2)
     if bad.any():
         log.warning("sgreflect: the one-bounce light of %d of %d pixels is not finite and is set to 0 "
                     "(a numerical failure of the SG model: please report the scene)", bad.sum(), bad.size)
         img[bad] = 0.0
-    return reconstruct(img, sensor.film().rfilter(), edge, samples).astype(np.float32)
+    return reconstruct(img, sensor.film().rfilter(), *(sub_samples or ())).astype(np.float32)
 
 
 #: Points per pixel of the midpoint rule that integrates the reconstruction filter over a pixel.
@@ -207,13 +206,14 @@ def reconstruct(img, rfilter, edge=None, samples=None):
     if samples is not None:
         values, px, py, k = samples
         ix, iy = np.floor(px).astype(np.int64), np.floor(py).astype(np.int64)
-        reach = int(np.ceil(rfilter.radius()))
-        for dy in range(-reach, reach + 1):
+        reach = range(-int(np.ceil(rfilter.radius())), int(np.ceil(rfilter.radius())) + 1)
+        wx = [_filter(rfilter, ix + dx + 0.5 - px) / (k * k) for dx in reach]
+        for dy in reach:
             cy = iy + dy
             wy = _filter(rfilter, cy + 0.5 - py)
-            for dx in range(-reach, reach + 1):
+            for dx, wx_d in zip(reach, wx):
                 cx = ix + dx
-                wgt = wy * _filter(rfilter, cx + 0.5 - px) / (k * k)
+                wgt = wy * wx_d
                 on = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h) & (wgt != 0)
                 np.add.at(acc, (cy[on], cx[on]), wgt[on, None] * values[on])
                 np.add.at(norm, (cy[on], cx[on]), wgt[on])
