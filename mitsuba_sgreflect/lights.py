@@ -88,9 +88,12 @@ def incident_light(scene, centroids, face_normals, vis_points, bulge, area_sampl
     visibility is tested, lifted `bulge` (N,) off the facet toward the light (see Triangles.bulge);
     visibility: 'raytrace' (a shadow ray from every point), 'vsm' (variance shadow maps of
     `vsm_resolution`, built only for lights that probe rays find can be blocked) or 'none'.
+    Returns the IncidentLight rows and the light reaching each visibility point, (N, S): the
+    lights' irradiance at the centroid (mean over RGB) times each point's visibility, summed.
     """
-    N = len(centroids)
+    N, S = vis_points.shape[:2]
     rows = []
+    point_light = np.zeros((N, S))
     for index, emitter in enumerate(reflecting_emitters(scene)):
         uv, delta = _emitter_samples(emitter, area_samples)
         K = len(uv)
@@ -107,20 +110,22 @@ def incident_light(scene, centroids, face_normals, vis_points, bulge, area_sampl
             pdf = np.broadcast_to(np.asarray(ds.pdf.numpy(), np.float64).reshape(-1), (N * K,))
             # A sample stands for 1/(K pdf) sr of the light; an SG with that integral has lambda = 2 pi K pdf.
             inv_lambda = np.where(pdf > 0, 1.0 / (2 * np.pi * K * np.maximum(pdf, 1e-30)), 0.0)
+        vis = np.ones((N * K, S))                                  # per (triangle, sample), point
         if visibility != 'none':
             p, n, tgt = _shadow_rays(vis_points, face_normals, bulge, target, centroids, K, directional)
             if visibility == 'raytrace':
                 vis = raytrace.unblocked(scene, p.reshape(-1, 3), n.reshape(-1, 3), tgt.reshape(-1, 3))
-                E = E * vis.reshape(N * K, -1).mean(axis=1)[:, None]
+                vis = vis.reshape(N * K, S).astype(np.float64)
             elif plan.light_can_be_blocked(scene, index, emitter, p, n, tgt):
                 normals = _rows(ds.n, N * K)
                 ref = np.argmin(np.linalg.norm(centroids - centroids.mean(axis=0), axis=1))
                 maps = vsm.light_maps(scene, emitter, target.reshape(N, K, 3)[ref],
                                       normals.reshape(N, K, 3)[ref], vsm_resolution)
-                vis = np.stack([maps[k].visibility(p[k::K].reshape(-1, 3)).reshape(N, -1).mean(axis=1)
-                                for k in range(K)], axis=1)
-                E = E * vis.reshape(N * K)[:, None]
+                vis = np.stack([maps[k].visibility(p[k::K].reshape(-1, 3)).reshape(N, S) for k in range(K)],
+                               axis=1).reshape(N * K, S)
         E = np.where(np.isfinite(E), E, 0.0)
+        point_light += (E.mean(axis=1)[:, None] * vis).reshape(N, K, S).sum(axis=1)
+        E = E * vis.mean(axis=1)[:, None]
         if K > 1:
             d, E, inv_lambda, dist = _merge_samples(d.reshape(N, K, 3), E.reshape(N, K, 3),
                                                     inv_lambda.reshape(N, K), dist.reshape(N, K), face_normals)
@@ -130,9 +135,10 @@ def incident_light(scene, centroids, face_normals, vis_points, bulge, area_sampl
                                   np.full(int(keep.sum()), index)))
     if not rows:
         return IncidentLight(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros(0),
-                             np.zeros(0, np.int64))
+                             np.zeros(0, np.int64)), point_light
     return IncidentLight(*(np.concatenate([getattr(r, f) for r in rows])
-                           for f in ('triangle', 'direction', 'irradiance', 'inv_sharpness', 'distance', 'light')))
+                           for f in ('triangle', 'direction', 'irradiance', 'inv_sharpness', 'distance', 'light'))), \
+        point_light
 
 
 def _merge_samples(d, E, inv_lambda, dist, normals):
@@ -160,11 +166,13 @@ def _merge_samples(d, E, inv_lambda, dist, normals):
 
 
 def shadow_crossed(scene, tris, points, area_samples=4):
-    """(N,) bool: triangles that a shadow boundary crosses, i.e. where for some light sample (a
-    k x k grid of ``area_samples`` per area light) some of `points` (N, S, 3) on the triangle see
-    it and others do not. Shadow rays as in ``incident_light`` (lifted off curved facets)."""
+    """(N,) bool twice: triangles that a shadow boundary crosses, i.e. where for some light sample
+    (a k x k grid of ``area_samples`` per area light) some of `points` (N, S, 3) on the triangle
+    see it and others do not; first for the point, spot and directional lights (a hard
+    boundary), then for the area lights (one edge of a penumbra). Shadow rays as in
+    ``incident_light`` (lifted off curved facets)."""
     N = len(tris)
-    crossed = np.zeros(N, bool)
+    crossed = {True: np.zeros(N, bool), False: np.zeros(N, bool)}
     for emitter in reflecting_emitters(scene):
         uv, _ = _emitter_samples(emitter, area_samples)
         K = len(uv)
@@ -174,8 +182,8 @@ def shadow_crossed(scene, tris, points, area_samples=4):
                                  K, directional)
         vis = raytrace.unblocked(scene, p.reshape(-1, 3), n.reshape(-1, 3), tgt.reshape(-1, 3)).reshape(N * K, -1)
         lit = _rows(spec, N * K).max(axis=1) > 0
-        crossed |= (lit & vis.any(axis=1) & ~vis.all(axis=1)).reshape(N, K).any(axis=1)
-    return crossed
+        crossed[is_delta(emitter)] |= (lit & vis.any(axis=1) & ~vis.all(axis=1)).reshape(N, K).any(axis=1)
+    return crossed[True], crossed[False]
 
 
 def facing_any_light(scene, tris, twosided):

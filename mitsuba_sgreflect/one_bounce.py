@@ -145,9 +145,6 @@ CULL = 1e-5
 #: factors in the SG-weighted mean direction over the triangle (``_lobe_over_triangle``).
 MEAN_DIRECTION_RADIUS = 0.3
 _COS_MEAN_DIRECTION_RADIUS = math.cos(MEAN_DIRECTION_RADIUS)
-#: Receiver-visibility shadow rays aim at the centroid and at these points toward each vertex
-#: (barycentric weight of the vertex).
-VIS_TOWARD_VERTEX = 0.6
 
 
 @dataclass
@@ -155,7 +152,7 @@ class _Reflector:
     """One reflector triangle as seen from the receivers (world space, Float64 vertices)."""
     a: list             # vertices minus the receiver position (mi.Vector3d)
     centroid: mi.Point3f
-    targets: object     # () -> where the shadow rays toward the triangle end (see VIS_TOWARD_VERTEX)
+    targets: object     # () -> where the shadow rays toward the triangle end (scene_data._visibility_targets)
     normal: mi.Vector3f
     w: mi.Vector3f      # omega*: unit direction from the receiver to the centroid
     cos_radius: mi.Float  # cosine of the angular radius of the triangle seen from the receiver
@@ -178,10 +175,12 @@ def _reflector(buffers, i, x, p, active):
     h = -dr.dot(d, normal)
 
     def targets():
-        """The centroid and a point toward each vertex, lifted off a curved surface's facet."""
+        """Its four visibility targets (``scene_data._visibility_targets``: the centroid and a
+        point toward each vertex, of the lit part where it is partly lit), lifted off a curved
+        surface's facet."""
         bulge = dr.gather(mi.Float, buffers['bulge'], i, active)
-        points = [centroid_f] + [mi.Point3f(VIS_TOWARD_VERTEX * vk + (1.0 - VIS_TOWARD_VERTEX) * centroid) for vk in v]
-        return [raytrace.lifted(q, normal, bulge, p) for q in points]
+        return [raytrace.lifted(dr.gather(mi.Point3f, buffers['vis_target'], 4 * i + k, active), normal, bulge, p)
+                for k in range(4)]
     return _Reflector(a=a, centroid=centroid_f, targets=targets, normal=normal, w=d / dr.maximum(dist, 1e-30),
                       cos_radius=dr.safe_sqrt(1.0 - sin_r * sin_r), height=h,
                       off_plane=dr.abs(h) > 1e-5 * dist)

@@ -35,8 +35,18 @@ EXTENT_RATIO_SCENE = 1.0 / 24.0
 #: ... but never below this fraction of the diagonal (triangles that touch a light).
 MIN_EXTENT_SCENE = 1.0 / 400.0
 #: A triangle that a shadow boundary crosses is split 1 -> 4 up to this many times (the model
-#: takes the light on a triangle as uniform over it).
-SHADOW_SPLIT_LEVELS = 3
+#: takes the light on a triangle as uniform over it); the boundary of a point, spot or
+#: directional light, sharp at every scale, up to SHADOW_SPLIT_LEVELS_HARD times.
+SHADOW_SPLIT_LEVELS, SHADOW_SPLIT_LEVELS_HARD = 3, 6
+#: The subdivision toward the lights and the first shadow splits take at most this share of
+#: ``max_triangles``; the hard shadow boundaries' further splits may use the rest.
+LIGHT_SUBDIVISION_SHARE = 0.5
+#: Receiver-visibility shadow rays aim at a triangle's centroid and at these points toward each
+#: vertex (barycentric weight of the vertex).
+VIS_TOWARD_VERTEX = 0.6
+#: A triangle whose visibility points' light spreads by more than this fraction of its largest
+#: is partly lit (``_visibility_targets``).
+PARTLY_LIT = 0.005
 #: In the tree's 6-D split points a unit normal counts as this fraction of the scene diagonal.
 TREE_NORMAL_SCALE = 1.0 / 8.0
 
@@ -51,7 +61,7 @@ class Settings:
     ism_resolution: int = 64
     area_samples: int = 16
     visibility_samples: int = 16
-    max_triangles: int = 5000
+    max_triangles: int = 10000
     effects: str = "auto"
     tree_threshold: int = 200
 
@@ -144,10 +154,12 @@ def prepare(scene, settings: Settings) -> SceneData:
     fn, sn, cen = tris.face_normals, tris.shading_normals, tris.centroids
     vis_points = _visibility_points(tris, settings.visibility_samples)
     timer = time.perf_counter()
-    incident = lights.incident_light(scene, cen, fn, vis_points, tris.bulge, settings.area_samples,
+    incident, point_light = lights.incident_light(scene, cen, fn, vis_points, tris.bulge, settings.area_samples,
                                      settings.light_visibility, settings.vsm_resolution)
     light_s = time.perf_counter() - timer
     refl = reflected_light.reflected_light(tris, tri_mat, incident, table)
+    vis_targets = _visibility_targets(tris, vis_points, geometry.stratified_barycentrics(settings.visibility_samples),
+                                      point_light)
 
     # Triangles that send out no diffuse light are skipped by the diffuse loop.
     lit = refl.diffuse.reshape(len(tris), -1).max(axis=1) > 0
@@ -198,6 +210,7 @@ def prepare(scene, settings: Settings) -> SceneData:
     V = tris.vertices[order]
     for k in range(3):
         b[f'v{k}'] = to_device(mi.Float64, V[:, k], np.float64)
+    b['vis_target'] = f32(vis_targets[order].reshape(-1, 3))       # 4 per triangle
     b['normal'] = f32(fn[order])
     b['bulge'] = f32(tris.bulge[order])
     b['tri_diffuse_eta'] = f32(table['diffuse_eta'][tri_mat[order]])
@@ -234,7 +247,7 @@ def prepare(scene, settings: Settings) -> SceneData:
                                          cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]], axis=1))
     b['node_representative'] = u32(tree.representative[node])
     vis = tree.visibility_members().ravel()        # the node's shadow-ray targets (raytrace)
-    b['node_vis_point'], b['node_vis_normal'] = f32(cen[order][vis]), f32(fn[order][vis])
+    b['node_vis_point'], b['node_vis_normal'] = f32(vis_targets[order][vis, 0]), f32(fn[order][vis])
     b['node_vis_bulge'] = f32(tris.bulge[order][vis])
     b['roots'] = u32(tree.roots)
     leaf_first, leaf_last = tree.leaf_spans()
@@ -339,10 +352,11 @@ def _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warne
         dist = np.maximum(_light_distance(scene, cur.centroids, emitters), MIN_EXTENT_SCENE * diag / ratio[src])
         return np.minimum(ratio[src] * dist, EXTENT_RATIO_SCENE * diag)
 
-    out, src, capped = geometry.subdivide(tris, target, settings.max_triangles)
+    out, src, capped = geometry.subdivide(tris, target, _light_budget(settings))
     if capped:
-        _warn_once(warned, f"subdivision stopped at max_triangles={settings.max_triangles}: some reflector "
-                           "triangles stay larger than the one-bounce model wants (raise max_triangles)")
+        _warn_once(warned, f"subdivision stopped at {LIGHT_SUBDIVISION_SHARE:.0%} of max_triangles="
+                           f"{settings.max_triangles}: some reflector triangles stay larger than the one-bounce "
+                           "model wants (raise max_triangles)")
     return out, np.nonzero(lit)[0][src]
 
 
@@ -353,23 +367,65 @@ def _visibility_points(tris, count):
     return 0.999 * points + 0.001 * tris.centroids[:, None, :]
 
 
+def _visibility_targets(tris, points, barycentrics, point_light):
+    """(N, 4, 3): where the receivers' shadow rays toward each triangle end (before the lift off a
+    curved facet): its centroid and a point toward each vertex (VIS_TOWARD_VERTEX); on a triangle
+    partly in shadow, the same points of its lit part, the light-weighted means of its visibility
+    points `points` (N, S, 3; `barycentrics` (S, 3)) and of those nearest each vertex. The model
+    gives such a triangle its mean light over all of it. A receiver that sees only the lit part
+    (a box's side looking at the floor triangles its foot stands on, part of them under it in
+    the dark) would otherwise count the dark part twice: as dark and as hidden."""
+    c = tris.centroids
+    out = np.concatenate([c[:, None], VIS_TOWARD_VERTEX * tris.vertices + (1.0 - VIS_TOWARD_VERTEX) * c[:, None]],
+                         axis=1)
+    top = point_light.max(axis=1)
+    partly = (top > 0) & (point_light.min(axis=1) < (1.0 - PARTLY_LIT) * top)
+    w, P = point_light[partly], points[partly]
+    lit_centre = np.einsum('ns,nsj->nj', w, P) / w.sum(axis=1)[:, None]
+    out[partly, 0] = lit_centre
+    region = np.argmax(barycentrics, axis=1)
+    for k in range(3):
+        wk = w * (region == k)
+        total = wk.sum(axis=1)
+        mean = np.einsum('ns,nsj->nj', wk, P) / np.maximum(total, 1e-300)[:, None]
+        out[partly, 1 + k] = np.where(total[:, None] > 0, mean, lit_centre)
+    return out
+
+
 def _split_shadow_boundaries(scene, tris, settings, warned):
-    """Split the triangles that a light's shadow boundary crosses, SHADOW_SPLIT_LEVELS times at
-    most, so that the light on each piece is (nearly) uniform: a triangle half in shadow would
-    otherwise shine with half its light from all of its area, also from the part in the light.
-    Returns the triangles and the index of the input triangle each comes from."""
-    smallest = tris.max_edge / 2 ** SHADOW_SPLIT_LEVELS * 1.01
+    """Split the triangles that a light's shadow boundary crosses, so that the light on each piece
+    is (nearly) uniform: a triangle half in shadow would otherwise shine with half its light from
+    all of its area, also from the part in the light. First every boundary, SHADOW_SPLIT_LEVELS
+    times at most, within the lights' share of max_triangles; then the hard boundaries of point,
+    spot and directional lights (sharp at every scale) down to SHADOW_SPLIT_LEVELS_HARD in all,
+    within max_triangles. Returns the triangles and the index of the input triangle each comes
+    from."""
+    size = tris.max_edge
+    tris, src = _split_crossed(scene, tris, settings, warned, size / 2 ** SHADOW_SPLIT_LEVELS, False,
+                               _light_budget(settings))
+    more, more_src = _split_crossed(scene, tris, settings, warned, size[src] / 2 ** SHADOW_SPLIT_LEVELS_HARD,
+                                    True, settings.max_triangles)
+    return more, src[more_src]
 
+
+def _split_crossed(scene, tris, settings, warned, smallest, hard_only, budget):
+    """One pass of ``_split_shadow_boundaries``: split the crossed triangles (by the hard
+    boundaries only, or by all) until their longest edge is down to `smallest` (per triangle)."""
     def target(cur, src):
-        points = _visibility_points(cur, settings.visibility_samples)
-        split = lights.shadow_crossed(scene, cur, points) & (cur.max_edge > smallest[src])
-        return np.where(split, 0.5 * cur.max_edge, np.inf)
+        hard, soft = lights.shadow_crossed(scene, cur, _visibility_points(cur, settings.visibility_samples))
+        crossed = hard if hard_only else hard | soft
+        return np.where(crossed & (cur.max_edge > 1.01 * smallest[src]), 0.5 * cur.max_edge, np.inf)
 
-    out, src, capped = geometry.subdivide(tris, target, settings.max_triangles)
+    out, src, capped = geometry.subdivide(tris, target, budget)
     if capped:
         _warn_once(warned, f"max_triangles={settings.max_triangles} stopped the splitting of triangles "
                            "that shadow boundaries cross (raise max_triangles)")
     return out, src
+
+
+def _light_budget(settings):
+    """Triangles the subdivision toward the lights (and the first shadow splits) may make."""
+    return int(LIGHT_SUBDIVISION_SHARE * settings.max_triangles)
 
 
 def decide_effects(requested, has_diffuse_reflector, has_glossy_reflector,

@@ -293,15 +293,59 @@ def test_triangles_that_a_shadow_crosses_are_split(monkeypatch):
     d = plane_and_panel(rough_conductor(0.2), res=8)
     scene = mi.load_dict(d)
     light = d["light"]["position"]
-    monkeypatch.setattr(scene_data, "SHADOW_SPLIT_LEVELS", 0)
-    unsplit = _partly_lit_area(scene, scene_data.prepare(scene, scene_data.Settings()), light)
-    monkeypatch.setattr(scene_data, "SHADOW_SPLIT_LEVELS", 3)
-    split = _partly_lit_area(scene, scene_data.prepare(scene, scene_data.Settings()), light)
-    print(f"area of partly lit triangles: {unsplit:.3f} unsplit, {split:.3f} split 3 times")
+    def partly_lit_area(levels, hard_levels):
+        monkeypatch.setattr(scene_data, "SHADOW_SPLIT_LEVELS", levels)
+        monkeypatch.setattr(scene_data, "SHADOW_SPLIT_LEVELS_HARD", hard_levels)
+        return _partly_lit_area(scene, scene_data.prepare(scene, scene_data.Settings()), light)
+    unsplit, three, six = partly_lit_area(0, 0), partly_lit_area(3, 3), partly_lit_area(3, 6)
+    print(f"area of partly lit triangles: {unsplit:.3f} unsplit, {three:.3f} split 3 times, {six:.4f} 6 times")
     assert unsplit > 0.5                  # the shadow's edge crosses the floor's triangles
-    assert split < 0.25 * unsplit         # each split halves the strip the edge leaves partly lit
+    assert three < 0.25 * unsplit         # each split halves the strip the edge leaves partly lit
+    # a point light's edge, three levels more: measured with 64 points, part of the strip lies in
+    # triangles whose 16 points all agree and which are not split (0.54 of `three` here)
+    assert six < 0.7 * three
     none = scene_data.prepare(scene, scene_data.Settings(light_visibility="none"))
     assert none.stats["triangles"] < scene_data.prepare(scene, scene_data.Settings()).stats["triangles"]
+
+
+def _floor_behind_a_wall():
+    """One big floor triangle across the foot of a black wall (x = 0), a point light and a
+    diffuse receiver panel on the +x side: the wall shadows the floor's -x part and hides it from
+    the receiver, so the receiver sees only the lit part of the one triangle that is half dark."""
+    floor = mi.Mesh("floor", 3, 1)
+    p = mi.traverse(floor)
+    p["vertex_positions"] = mi.Float(np.array([-1.0, 0, -1.5, 0.0, 0, 1.5, 1.2, 0, -1.5], np.float32))
+    p["faces"] = mi.UInt32(np.array([0, 1, 2], np.uint32))
+    p.update()
+    floor.set_bsdf(mi.load_dict(diffuse([0.8, 0.8, 0.8])))
+    return mi.load_dict({
+        "type": "scene",
+        "sensor": {"type": "perspective", "fov": 40, "near_clip": 1e-3,
+                   "to_world": T().look_at(origin=[0.25, 0.3, 0.0], target=[0.8, 0.3, 0.0], up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": 16, "height": 16, "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent"}},
+        "floor": floor,
+        "wall": {"type": "cube", "bsdf": diffuse([0.0, 0.0, 0.0]),
+                 "to_world": T().translate([0, 0.75, 0]).scale([0.02, 0.75, 2.0])},
+        "receiver": {"type": "rectangle", "bsdf": diffuse([0.8, 0.8, 0.8]),
+                     "to_world": T().translate([0.8, 0.3, 0]).rotate([0, 1, 0], -90).scale([0.3, 0.2, 1])},
+        "light": {"type": "point", "position": [1.5, 1.0, 0.0], "intensity": {"type": "rgb", "value": 5.0}}})
+
+
+def test_a_receiver_that_sees_only_the_lit_part_of_a_triangle_gets_its_light(monkeypatch):
+    # The model gives the half-dark floor triangle its mean light over all of it. Shadow rays
+    # toward its centroid and corners found half of it hidden behind the wall too, and counted
+    # the dark half twice (0.75 of the path tracer's light on the receiver); aimed at the lit
+    # part (scene_data._visibility_targets) they see all of it. Unsplit (max_triangles 6 keeps the
+    # floor one triangle) and split twice along the shadow's edge, both within 3 %.
+    scene = _floor_behind_a_wall()
+    ref = indirect_reference(scene, spp=4096, passes=2)
+    for levels, max_triangles in ((0, 6), (2, 10000)):
+        monkeypatch.setattr(scene_data, "SHADOW_SPLIT_LEVELS", 0)
+        monkeypatch.setattr(scene_data, "SHADOW_SPLIT_LEVELS_HARD", levels)
+        img = render(scene, {"type": "sgreflect", "direct": False, "max_triangles": max_triangles}, spp=1)
+        print(f"split {levels} times: energy {energy_ratio(img, ref):.3f}")
+        assert abs(energy_ratio(img, ref) - 1.0) < 0.03
 
 
 def test_effects_are_additive():
