@@ -1,0 +1,92 @@
+"""The indirect part's error of ``sgreflect`` against the path tracer's reference, per variant.
+
+For each variant the scene is rendered with ``sgreflect`` at 1 spp twice over the same seed, once
+whole and once with ``indirect: false``; their difference is sgreflect's indirect part exactly
+(the direct pass is the same seeded Monte Carlo in both), rendered as in a normal render (the
+cut's threshold counts the direct light). It is compared with the reference's indirect part
+(``path`` max_depth 3 minus 2, ``compare.reference``, cached in ``.cache/references``): its rel L1
+and energy ratio, and the rel MSE (eps 0.01) of the reference's own direct part plus sgreflect's
+indirect part, i.e. the full-image error that sgreflect's indirect pass leaves with a noise-free
+direct pass. Also prints the reflector triangles and the warm time of the whole render at 1 spp
+(fastest of 2 after the first; compare times within one sitting only).
+
+A variant is a comma list of NAME=VALUE: integrator properties (``cut_error=0.05``), or
+upper-case constants of ``mitsuba_sgreflect.scene_data`` (``SHADOW_SPLIT_LEVELS_HARD=3``), set
+for that variant only; ``defaults`` is the integrator as it is.
+
+Run from the repository root:
+    .venv/bin/python benchmarks/indirect_error.py scenes/glossy_ring.xml defaults PARTLY_LIT=2 SHADOW_SPLIT_LEVELS_HARD=3
+"""
+import argparse
+import time
+
+import mitsuba as mi
+import numpy as np
+
+mi.set_variant("llvm_ad_rgb")
+import mitsuba_sgreflect  # noqa: E402,F401  (registers the 'sgreflect' integrator)
+from mitsuba_sgreflect import compare, scene_data  # noqa: E402
+
+
+def parse_variant(text):
+    """'a=1,B=2.5' -> (integrator properties, scene_data constants)."""
+    props, consts = {}, {}
+    for item in filter(None, text.split(",")):
+        if item == "defaults":
+            continue
+        name, value = item.split("=", 1)
+        value = {"true": True, "false": False}.get(value, value)
+        if isinstance(value, str):
+            try:
+                value = int(value)
+            except ValueError:
+                try:
+                    value = float(value)
+                except ValueError:
+                    pass
+        if name.isupper():
+            if not hasattr(scene_data, name):
+                raise SystemExit(f"scene_data has no constant {name}")
+            consts[name] = value
+        else:
+            props[name] = value
+    return props, consts
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("scene")
+    p.add_argument("variants", nargs="+")
+    p.add_argument("--ref-spp", type=int, default=65536)
+    p.add_argument("--cache", default=".cache/references")
+    args = p.parse_args()
+    full = np.asarray(compare.reference(args.scene, args.ref_spp, 3, args.cache).image, np.float64)
+    direct = np.asarray(compare.reference(args.scene, args.ref_spp, 2, args.cache).image, np.float64)
+    truth = full - direct
+    for text in args.variants:
+        props, consts = parse_variant(text)
+        saved = {name: getattr(scene_data, name) for name in consts}
+        for name, value in consts.items():
+            setattr(scene_data, name, value)
+        try:
+            scene = compare.load_scene(args.scene, {})
+            whole = mi.load_dict({"type": "sgreflect", **props})
+            direct_only = mi.load_dict({"type": "sgreflect", **props, "indirect": False, "direct": True})
+            times = []
+            for _ in range(3):
+                start = time.perf_counter()
+                img = np.array(mi.render(scene, integrator=whole, spp=1, seed=3), np.float64)
+                times.append(time.perf_counter() - start)
+            ours = img - np.array(mi.render(scene, integrator=direct_only, spp=1, seed=3), np.float64)
+            triangles = whole.data.stats["triangles"]
+        finally:
+            for name, value in saved.items():
+                setattr(scene_data, name, value)
+        rel_mse = compare.relative_mse(direct + ours, full)
+        print(f"{text:48s} triangles {triangles:6d}  warm {min(times[1:]):6.2f} s  "
+              f"indirect rel L1 {compare.relative_l1(ours, truth):.4f}  energy {ours.sum() / truth.sum():.4f}  "
+              f"rel MSE (reference direct + ours) {rel_mse:.3e}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
