@@ -1,8 +1,8 @@
 """The indirect part's error of ``sgreflect`` against the path tracer's reference, per variant.
 
-For each variant the scene is rendered with ``sgreflect`` at 1 spp twice over the same seed, once
-whole and once with ``indirect: false``; their difference is sgreflect's indirect part exactly
-(the direct pass is the same seeded Monte Carlo in both), rendered as in a normal render (the
+For each variant the scene is rendered with ``sgreflect`` at 1 spp, whole and as its direct pass
+alone (``compare.direct_pass``); their difference is sgreflect's indirect part exactly (the
+direct pass is the same seeded Monte Carlo in both), rendered as in a normal render (the
 cut's threshold counts the direct light). It is compared with the reference's indirect part
 (``path`` max_depth 3 minus 2, ``compare.reference``, cached in ``.cache/references``): its rel L1
 and energy ratio, and the rel MSE (eps 0.01) of the reference's own direct part plus sgreflect's
@@ -18,7 +18,6 @@ Run from the repository root:
     .venv/bin/python benchmarks/indirect_error.py scenes/glossy_ring.xml defaults PARTLY_LIT=2 SHADOW_SPLIT_LEVELS_HARD=3
 """
 import argparse
-import time
 
 import mitsuba as mi
 import numpy as np
@@ -71,19 +70,14 @@ def main():
         try:
             scene = compare.load_scene(args.scene, {})
             whole = mi.load_dict({"type": "sgreflect", **props})
-            direct_only = mi.load_dict({"type": "sgreflect", **props, "indirect": False, "direct": True})
-            times = []
-            for _ in range(3):
-                start = time.perf_counter()
-                img = np.array(mi.render(scene, integrator=whole, spp=1, seed=3), np.float64)
-                times.append(time.perf_counter() - start)
-            ours = img - np.array(mi.render(scene, integrator=direct_only, spp=1, seed=3), np.float64)
+            renders = [compare.timed_render(scene, whole, spp=1) for _ in range(3)]
+            ours = renders[-1][0] - compare.direct_pass(scene, whole.properties(), 1)
             triangles = whole.data.stats["triangles"]
         finally:
             for name, value in saved.items():
                 setattr(scene_data, name, value)
         rel_mse = compare.relative_mse(direct + ours, full)
-        print(f"{text:48s} triangles {triangles:6d}  warm {min(times[1:]):6.2f} s  "
+        print(f"{text:48s} triangles {triangles:6d}  warm {min(t for _, t in renders[1:]):6.2f} s  "
               f"indirect rel L1 {compare.relative_l1(ours, truth):.4f}  energy {ours.sum() / truth.sum():.4f}  "
               f"rel MSE (reference direct + ours) {rel_mse:.3e}", flush=True)
 

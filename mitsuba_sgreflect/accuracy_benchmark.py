@@ -266,8 +266,7 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
     def direct_image(spp):
         """Mitsuba ``direct`` as sgreflect renders it (``indirect: false``), seed 0."""
         if spp not in direct_only:
-            direct_only[spp] = compare.timed_render(
-                scene, mi.load_dict({"type": "sgreflect", "indirect": False}), spp=spp)[0]
+            direct_only[spp] = compare.direct_pass(scene, {"type": "sgreflect"}, spp)
         return direct_only[spp]
 
     def sgreflect(knob, value, props, spp):

@@ -104,6 +104,14 @@ def timed_render(scene, integrator=None, spp=0, seed=0):
     return image_io.as_rgb(img), seconds
 
 
+def direct_pass(scene, properties, spp):
+    """sgreflect's direct pass alone (numpy): the integrator of these properties with
+    ``indirect: false``, at `spp` and seed 0. It is the same seeded Monte Carlo as the direct
+    pass inside that integrator's image at seed 0, so that image minus it is exactly its
+    indirect part."""
+    return timed_render(scene, mi.load_dict({**properties, "indirect": False}), spp=spp)[0]
+
+
 def scene_spp(scene):
     """Samples per pixel of the scene's own sampler."""
     return int(scene.sensors()[0].sampler().sample_count())
@@ -326,12 +334,9 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
     _, first_s = timed_render(scene, spp=spp)                  # compile (and pre-render)
     compile_s = None
     if has_props:
-        direct = mi.load_dict({**integ.properties(), "indirect": False})
-
         def indirect_part(img, n):
-            """The indirect light in sgreflect's image `img` (n spp, seed 0): the image minus its
-            direct pass, the same seeded Monte Carlo (``indirect: false``)."""
-            return img - timed_render(scene, direct, spp=n)[0]
+            """The indirect light in sgreflect's image `img` (n spp, seed 0)."""
+            return img - direct_pass(scene, integ.properties(), n)
         if balance:
             probe, probe_s = timed_render(scene, spp=spp)      # the indirect pass and a direct pass at spp
             compile_s = first_s - probe_s

@@ -165,15 +165,17 @@ def _merge_samples(d, E, inv_lambda, dist, normals):
     return axis, E.sum(axis=1) * scale[:, None], inv, np.where(W > 0, distance, 1.0)
 
 
-def shadow_crossed(scene, tris, points, area_samples=4):
-    """(N,) bool twice: triangles that a shadow boundary crosses, i.e. where for some light sample
-    (a k x k grid of ``area_samples`` per area light) some of `points` (N, S, 3) on the triangle
-    see it and others do not; first for the point, spot and directional lights (a hard
-    boundary), then for the area lights (one edge of a penumbra). Shadow rays as in
+def shadow_crossed(scene, tris, points, area_samples=4, hard_only=False):
+    """(N,) bool: triangles that a shadow boundary crosses, i.e. where for some light sample (a
+    k x k grid of ``area_samples`` per area light) some of `points` (N, S, 3) on the triangle see
+    it and others do not; with `hard_only`, the boundaries of point, spot and directional lights
+    only (sharp, where an area light's penumbra spreads its edge). Shadow rays as in
     ``incident_light`` (lifted off curved facets)."""
     N = len(tris)
-    crossed = {True: np.zeros(N, bool), False: np.zeros(N, bool)}
+    crossed = np.zeros(N, bool)
     for emitter in reflecting_emitters(scene):
+        if hard_only and not is_delta(emitter):
+            continue
         uv, _ = _emitter_samples(emitter, area_samples)
         K = len(uv)
         ds, spec = sample_emitter(emitter, tris.centroids, tris.face_normals, uv)
@@ -182,8 +184,8 @@ def shadow_crossed(scene, tris, points, area_samples=4):
                                  K, directional)
         vis = raytrace.unblocked(scene, p.reshape(-1, 3), n.reshape(-1, 3), tgt.reshape(-1, 3)).reshape(N * K, -1)
         lit = _rows(spec, N * K).max(axis=1) > 0
-        crossed[is_delta(emitter)] |= (lit & vis.any(axis=1) & ~vis.all(axis=1)).reshape(N, K).any(axis=1)
-    return crossed[True], crossed[False]
+        crossed |= (lit & vis.any(axis=1) & ~vis.all(axis=1)).reshape(N, K).any(axis=1)
+    return crossed
 
 
 def facing_any_light(scene, tris, twosided):

@@ -412,9 +412,13 @@ def _split_crossed(scene, tris, settings, warned, smallest, hard_only, budget):
     """One pass of ``_split_shadow_boundaries``: split the crossed triangles (by the hard
     boundaries only, or by all) until their longest edge is down to `smallest` (per triangle)."""
     def target(cur, src):
-        hard, soft = lights.shadow_crossed(scene, cur, _visibility_points(cur, settings.visibility_samples))
-        crossed = hard if hard_only else hard | soft
-        return np.where(crossed & (cur.max_edge > 1.01 * smallest[src]), 0.5 * cur.max_edge, np.inf)
+        # only the triangles still above their smallest size are traced
+        split = cur.max_edge > 1.01 * smallest[src]
+        if split.any():
+            part = cur.select(split)
+            split[split] = lights.shadow_crossed(scene, part, _visibility_points(part, settings.visibility_samples),
+                                                 hard_only=hard_only)
+        return np.where(split, 0.5 * cur.max_edge, np.inf)
 
     out, src, capped = geometry.subdivide(tris, target, budget)
     if capped:
