@@ -31,7 +31,8 @@ solid angles (``_focused``; the smooth factors are taken at the point of T that 
 warped triangle stands for, clipped into T). This is the focusing inside a triangle that makes a caustic: on the
 ring the indirect image's rel L1 against the path tracer went 0.0361 -> 0.0316 (brute force
 0.0302), against quadrature of the varying axis the median error 9 % -> 0.6 %
-(tests/test_triangle.py). The same warp of the product lobe (glossy -> glossy, the product's
+(tests/test_triangle.py). A receiver next to the triangle (seen wider than FOCUS_RADIUS) gets
+it faded out: there the first-order warp was wrong. The same warp of the product lobe (glossy -> glossy, the product's
 axis turning by its share of the reflector axis's turn) changed nothing on the ring (0.0316)
 and made its indirect pass 54 % slower, so it is not done there. ``triangle_radiance`` evaluates one triangle: its
 diffuse terms, then a symbolic loop over its lobe slots (one per light, NDF lobe and side);
@@ -236,6 +237,17 @@ def _mapped(T, stretch):
 #: counts as focused to a point: its integral is the triangle's solid angle times the lobe at the
 #: warped centroid.
 FOCUS_MIN_RATIO = 1e-4
+#: The warp (``_focused``) is whole over triangles seen within FOCUS_RADIUS[0] (rad; the angular
+#: radius, ``_Reflector.cos_radius``), fades out (linearly in the cosine) to none at
+#: FOCUS_RADIUS[1]. A first-order warp of the vertex directions assumes the axis varies linearly
+#: over the triangle as the receiver sees it; a receiver next to the triangle sees most of its
+#: solid angle in the few directions toward the nearest part, where the axis hardly varies, and
+#: the warp's one ratio of solid angles there was wrong: next to the seminar's GGX triangle's
+#: foot the floor got 0.50 of the path tracer's caustic at 0.002 from it and 0.88 at 0.03 (0.85
+#: and 0.94 faded out), where the seminar's triangle lost most of its error (its indirect rel MSE
+#: 1.61e-5 -> 1.04e-5, the ring's 4.70e-5 -> 4.60e-5, the sharp triangle's unchanged).
+FOCUS_RADIUS = (MEAN_DIRECTION_RADIUS, 1.0)
+_FOCUS_COS = tuple(math.cos(r) for r in FOCUS_RADIUS)
 
 
 @dataclass
@@ -271,6 +283,8 @@ def _focused(T, axis, deviation):
     has_axis = dr.squared_norm(p) > 0                   # (inactive lanes gather none)
     p = dr.select(has_axis, dr.normalize(p), 0.0)
     w = [dr.normalize(a) for a in T.a]
+    fade = dr.clip((T.cos_radius - _FOCUS_COS[1]) / (_FOCUS_COS[0] - _FOCUS_COS[1]), 0.0, 1.0)
+    deviation = [d_k * fade for d_k in deviation]
     warped = []
     for w_k, d_k in zip(w, deviation):
         p_k = dr.normalize(p - mi.Vector3d(d_k))

@@ -518,11 +518,12 @@ def test_width_one_and_symbolic_loop():
     assert np.allclose(acc.numpy(), S_ref.sum(), rtol=1e-12)
 
 
-def _curved_patch_cases(n, seed):
+def _curved_patch_cases(n, seed, distance=(0.1, 3.0), radius=(0.0, 0.3)):
     """Random small triangles of a curved mirror (vertex normals of a sphere of radius R, concave
-    or convex) lit by a point light, seen by receivers near their reflected centroid ray at 0.1
-    to 3 scene units: (vertices, vertex normals, light, receiver, sharpness) per case, only
-    those whose triangle the receiver sees within 0.3 rad of its centroid."""
+    or convex) lit by a point light, seen by receivers near their reflected centroid ray at
+    `distance` (scene units; the triangles are 0.02-0.1 across): (vertices, vertex normals,
+    light, receiver, sharpness) per case, only those whose triangle the receiver sees with an
+    angular radius (to the farthest vertex) within `radius` (rad)."""
     rng = np.random.default_rng(seed)
     cases = []
     while len(cases) < n:
@@ -537,21 +538,21 @@ def _curved_patch_cases(n, seed):
         n_c = _unit(normals.mean(0))
         i = _unit(light - c)
         axis = 2 * (i @ n_c) * n_c - i
-        x = c + axis * np.exp(rng.uniform(np.log(0.1), np.log(3.0)))
+        x = c + axis * np.exp(rng.uniform(*np.log(distance)))
         x += _unit(rng.normal(size=3)) * rng.uniform(0, 1.5 / np.sqrt(lam)) * np.linalg.norm(x - c)
-        if np.arccos(np.clip(_unit(V - x) @ _unit(c - x), -1, 1)).max() < 0.3:
+        r = np.arccos(np.clip(_unit(V - x) @ _unit(c - x), -1, 1)).max()
+        if radius[0] <= r < radius[1] and (x - c) @ np.cross(V[1] - V[0], V[2] - V[0]) > 0:
             cases.append((V, normals, light, x, lam))
     return cases
 
 
-def test_focused_triangle_against_quadrature_of_the_varying_axis():
-    """A curved mirror's lobe axis varies over each triangle (vertex normals, light direction per
-    point). one_bounce._focused warps the triangle so that the axis is fixed over it and scales
-    the SG integral by the ratio of solid angles: against a quadrature of the reflected lobe with
-    its own axis reflect(l(y), n(y)) at every point y (interpolated normal, exact light
-    direction), and against the constant centroid axis it replaces."""
+def _focused_errors(cases):
+    """Relative errors (focused, constant axis) of the lobe's integral over each case's triangle
+    (``_curved_patch_cases``) against a quadrature of the reflected lobe with its own axis
+    reflect(l(y), n(y)) at every point y (interpolated normal, exact light direction): with
+    one_bounce._focused's warp, and with the constant centroid axis it replaces."""
     from mitsuba_sgreflect import geometry, reflected_light
-    V, normals, light, x, lam = (np.array(a) for a in zip(*_curved_patch_cases(40, seed=3)))
+    V, normals, light, x, lam = (np.array(a) for a in zip(*cases))
     bary = geometry.stratified_barycentrics(250 * 250)
     truth = []
     for Vc, nc, lc, xc, lc_lam in zip(V, normals, light, x, lam):
@@ -573,17 +574,40 @@ def test_focused_triangle_against_quadrature_of_the_varying_axis():
     axis = 2 * np.einsum("ij,ij->i", i, n_c)[:, None] * n_c - i
     deviation = reflected_light.vertex_axis_deviation(tris, np.arange(len(V)), i, np.linalg.norm(light - c, axis=1),
                                                       np.ones(len(V)), axis)
-    T = one_bounce._Reflector(a=[_v3(V[:, k] - x) for k in range(3)], centroid=None, targets=None, normal=None,
-                              w=_v3f(_unit(c - x)), cos_radius=mi.Float(0.0), height=None, off_plane=None)
+    a = [_v3(V[:, k] - x) for k in range(3)]
+    w_c = _v3f(_unit(c - x))
+    T = one_bounce._Reflector(a=a, centroid=None, targets=None, normal=None, w=w_c,
+                              cos_radius=one_bounce._cos_to_farthest(w_c, a), height=None, off_plane=None)
     p, sharpness = _v3f(-axis), mi.Float(lam.astype(np.float32))
     F = one_bounce._focused(T, p, [_v3f(deviation[:, k]) for k in range(3)])
     S_warped = mi.Float(sg_triangle_integral(*F.T.a, mi.Vector3d(p), mi.Float64(sharpness)))
     S = F.integral(S_warped, dr.exp(sharpness * (dr.dot(F.T.w, p) - 1.0))).numpy()
-    focused = np.abs(S / truth - 1)
-    constant = np.abs(run_S(V - x[:, None], -axis, lam) / truth - 1)
+    assert np.all(np.isfinite(S))
+    return np.abs(S / truth - 1), np.abs(run_S(V - x[:, None], -axis, lam) / truth - 1)
+
+
+def test_focused_triangle_against_quadrature_of_the_varying_axis():
+    """A curved mirror's lobe axis varies over each triangle (vertex normals, light direction per
+    point). one_bounce._focused warps the triangle so that the axis is fixed over it and scales
+    the SG integral by the ratio of solid angles (``_focused_errors``), for triangles seen within
+    0.3 rad, where the warp is whole."""
+    focused, constant = _focused_errors(_curved_patch_cases(40, seed=3))
     f90, c90 = np.percentile(focused, 90), np.percentile(constant, 90)
     print(f"relative error p50 / p90 / max: focused {np.median(focused):.4f} / {f90:.4f} / {focused.max():.4f}, "
           f"constant axis {np.median(constant):.3f} / {c90:.3f} / {constant.max():.3f}")
-    assert np.all(np.isfinite(S))
     assert np.median(focused) < 0.01 and f90 < 0.05 and focused.max() < 0.2    # measured 0.0064, 0.028, 0.13
     assert c90 > 10 * f90          # what the test would see without the warp (measured 1.36)
+
+
+def test_focus_fades_out_over_triangles_seen_wide(monkeypatch):
+    """A receiver next to a curved mirror's triangle (seen wider than 1 rad) sees most of it
+    toward its nearest part, where the axis hardly varies: the first-order warp's one ratio of
+    solid angles is wrong there, and one_bounce.FOCUS_RADIUS fades it out. Against the same
+    quadrature, the faded warp is closer to the truth than the whole warp would be."""
+    cases = _curved_patch_cases(30, seed=5, distance=(0.005, 0.05), radius=(1.0, 1.6))
+    faded, constant = _focused_errors(cases)
+    monkeypatch.setattr(one_bounce, "_FOCUS_COS", (-2.0, -3.0))      # the warp whole at any width
+    whole, _ = _focused_errors(cases)
+    stats = lambda e: f"{np.median(e):.3f} / {np.percentile(e, 90):.3f}"
+    print(f"relative error p50 / p90: faded {stats(faded)}, whole {stats(whole)}, constant axis {stats(constant)}")
+    assert np.median(faded) < 0.7 * np.median(whole) and np.percentile(faded, 90) < np.percentile(whole, 90)
