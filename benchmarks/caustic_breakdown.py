@@ -10,10 +10,12 @@ lobes of sgreflect's reflector triangles (the ``glossy_diffuse`` term), evaluate
 3. the same with the light direction and shading normal of each triangle's centroid (the
    model's "constant incidence", ALGORITHM.md §3.2);
 4. the same with the model's SG radiance of each triangle (the GGX/Beckmann SG fit, warped and
-   stretched, ``sg.WarpStretch``),
+   stretched, ``sg.WarpStretch``), without and with its shape factor
+   (``reflected_light.shape_factor``) at every point,
    and then with its smooth factors (the reflector's outgoing factor, the receiver's BSDF and
    cosine) taken in one direction per triangle: the model's omega* (``one_bounce._peak_direction``),
-   or the SG-weighted mean direction over the triangle;
+   or the SG-weighted mean direction over the triangle, each without and with the shape factor
+   there too (blended by the part of the lobe the triangle holds, as the model does);
 5. the model itself (``sgreflect`` with ``effects=glossy_diffuse``, this pixel), without the
    reflector tree (brute force) and with it.
 
@@ -21,8 +23,8 @@ lobes of sgreflect's reflector triangles (the ``glossy_diffuse`` term), evaluate
 
 Steps 2-4 use the receiver's own BSDF (Mitsuba's, diffuse lobes only) at every point, so they
 differ only on the reflector's side; 4 -> 5 is the SG integral over the spherical triangle with
-the receiver's smooth factors taken in one direction. Point and spot lights only; visibility
-from the light is not tested in 2-4 (pick a pixel whose reflectors are lit).
+the receiver's smooth factors taken in one direction. Point, spot and directional lights only;
+visibility from the light is not tested in 2-4 (pick a pixel whose reflectors are lit).
 """
 import argparse
 
@@ -86,9 +88,9 @@ def main():
     from mitsuba_sgreflect import one_bounce, reflected_light, scene_data, sg
 
     scene = mi.load_file(args.scene, resx=args.res, resy=args.res)
-    if not all(mi.has_flag(e.flags(), mi.EmitterFlags.DeltaPosition) for e in scene.emitters()):
-        raise SystemExit("caustic_breakdown: every light must be a point or spot light (the quadrature "
-                         "takes one light direction per point)")
+    if not all(mi.has_flag(e.flags(), mi.EmitterFlags.Delta) for e in scene.emitters()):
+        raise SystemExit("caustic_breakdown: every light must be a point, spot or directional light (the "
+                         "quadrature takes one light direction per point)")
     row, col = args.pixel
     ray, _ = scene.sensors()[0].sample_ray(0.0, 0.0, mi.Point2f((col + 0.5) / args.res, (row + 0.5) / args.res),
                                            mi.Point2f(0.5))
@@ -158,18 +160,33 @@ def main():
         length = np.maximum(np.linalg.norm(pre, axis=1), 1e-30)
         return np.exp(lam[t, s] * (np.einsum('ij,ij->i', pre, -axis[t, s]) / length - 1)) / length ** 3
 
+    def shape(s, t, d, held):
+        """The model's shape factor of slot s's lobes of triangles t toward directions d
+        (``reflected_light.shape_factor``), blended toward 1 by `held` (the unit lobe's integral
+        over the triangle; 0: the factor itself); 0 where d is undefined (no lobe)."""
+        ti = mi.UInt32(t)
+        factor = reflected_light.shape_factor(b, mi.UInt32(s), mi.Bool(True), _vec(-axis[t, s]), _vec(side[s] * n_s[t]),
+                                              mi.Float(lam[t, s].astype(np.float32)), dr.gather(mi.Float, alpha, ti),
+                                              dr.gather(mi.Bool, ggx, ti))
+        return np.nan_to_num(np.asarray(factor(_vec(d), stretch(s, t), mi.Float(np.broadcast_to(np.asarray(held, np.float32), len(t)).copy())).numpy()))
+
     # the model's SG radiance: with its smooth factors at every point, and in one direction per
     # triangle (omega*, the model's over narrow triangles, and the SG-weighted mean direction, its
     # over triangles seen wider than one_bounce.MEAN_DIRECTION_RADIUS)
     p_x = dr.gather(mi.Point3f, si.p, dr.zeros(mi.UInt32, N))
     view = one_bounce._reflector(b, mi.UInt32(np.arange(N)), mi.Point3d(p_x), p_x, mi.Bool(True))
-    model_sg, one_dir = np.zeros(3), {"omega*": np.zeros(3), "mean": np.zeros(3)}
+    model_sg, model_sg_shaped = np.zeros(3), np.zeros(3)
+    one_dir = {k: np.zeros(3) for k in ("omega*", "mean", "omega* shaped", "mean shaped")}
     for s in range(S):
         live = (amp[tri, s].max(axis=1) > 0) & (lam[tri, s] < 1e30)
         g = np.where(live, lobe(s, tri, w), 0.0)
         model_sg += np.einsum('ij,i,ij,i->j', amp[tri, s], g * outgoing(s, w, tri), f_x, dw)
+        model_sg_shaped += np.einsum('ij,i,ij,i->j', amp[tri, s], g * outgoing(s, w, tri) * shape(s, tri, w, 0.0),
+                                     f_x, dw)
         mass = np.zeros((N, 3))
         np.add.at(mass, tri, amp[tri, s] * (g * dw)[:, None])
+        held = np.zeros(N)
+        np.add.at(held, tri, g * dw)
         mean = np.zeros((N, 3))
         np.add.at(mean, tri, w * (g * dw)[:, None])
         st = stretch(s, np.arange(N))
@@ -178,7 +195,9 @@ def main():
         peak = dr.normalize(peak)
         for name, d in (("omega*", np.asarray(peak.numpy()).reshape(3, -1).T),
                         ("mean", mean / np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-30))):
-            one_dir[name] += np.einsum('ij,i,ij->j', mass, outgoing(s, d, np.arange(N)), receiver_f(d))
+            factors = np.einsum('ij,i,ij->ij', mass, outgoing(s, d, np.arange(N)), receiver_f(d))
+            one_dir[name] += factors.sum(axis=0)
+            one_dir[name + " shaped"] += np.einsum('ij,i->j', factors, shape(s, np.arange(N), d, held))
 
     def model(**cut):
         integrator = mi.load_dict({"type": "sgreflect", "direct": False, "effects": "glossy_diffuse",
@@ -195,10 +214,13 @@ def main():
                     ("quadrature, Mitsuba's BSDF, light direction and shading normal at each centroid",
                      through_bsdf(True)),
                     ("quadrature of the model's SG radiance per triangle", model_sg),
+                    ("the same times its shape factor at every point", model_sg_shaped),
                     ("the same, its smooth factors in one direction per triangle: omega* (the model's "
                      "over narrow triangles)", one_dir["omega*"]),
                     ("the same, in the SG-weighted mean direction over each triangle (the model's over "
                      "wide ones)", one_dir["mean"]),
+                    ("the same with the shape factor: in omega*", one_dir["omega* shaped"]),
+                    ("the same with the shape factor: in the mean direction", one_dir["mean shaped"]),
                     ("the model without the tree (sgreflect, tree_threshold = 10^9)", model(tree_threshold=10 ** 9)),
                     ("the model (sgreflect, this pixel)", model())]:
         print(f"| {name} | {v.mean():.5f} | {100 * (v.mean() / truth - 1):+.1f} % |")
