@@ -8,7 +8,9 @@ cut's threshold counts the direct light). It is compared with the reference's in
 and energy ratio, and the rel MSE (eps 0.01) of the reference's own direct part plus sgreflect's
 indirect part, i.e. the full-image error that sgreflect's indirect pass leaves with a noise-free
 direct pass. Also prints the reflector triangles and the warm time of the whole render at 1 spp
-(fastest of 2 after the first; compare times within one sitting only).
+(fastest of 2 after the first; compare times within one sitting only). With ``--worst K``
+also where that rel MSE sits: the share of it in the worst 1 % of pixels, and the K worst
+pixels (row, column, the reference's indirect light and sgreflect's, channel means).
 
 A variant is a comma list of NAME=VALUE: integrator properties (``cut_error=0.05``), or
 upper-case constants of ``mitsuba_sgreflect.scene_data`` (``SHADOW_SPLIT_LEVELS_HARD=3``), set
@@ -58,6 +60,7 @@ def main():
     p.add_argument("variants", nargs="+")
     p.add_argument("--ref-spp", type=int, default=65536)
     p.add_argument("--cache", default=".cache/references")
+    p.add_argument("--worst", type=int, default=0, metavar="K", help="print the K pixels with the largest rel MSE")
     args = p.parse_args()
     full = np.asarray(compare.reference(args.scene, args.ref_spp, 3, args.cache).image, np.float64)
     direct = np.asarray(compare.reference(args.scene, args.ref_spp, 2, args.cache).image, np.float64)
@@ -80,6 +83,21 @@ def main():
         print(f"{text:48s} triangles {triangles:6d}  warm {min(t for _, t in renders[1:]):6.2f} s  "
               f"indirect rel L1 {compare.relative_l1(ours, truth):.4f}  energy {ours.sum() / truth.sum():.4f}  "
               f"rel MSE (reference direct + ours) {rel_mse:.3e}", flush=True)
+        if args.worst:
+            print_worst(direct + ours, full, ours, truth, args.worst)
+
+
+def print_worst(img, ref, ours, truth, k):
+    """Where the rel MSE of img against ref sits: the worst 1 % of pixels' share, the k worst."""
+    img, ref = img[..., :3], ref[..., :3]
+    per_pixel = ((img - ref) ** 2 / (ref ** 2 + 0.01)).mean(axis=-1)
+    order = np.argsort(per_pixel, axis=None)[::-1]
+    top = order[:max(1, per_pixel.size // 100)]
+    print(f"    the worst 1 % of pixels hold {per_pixel.flat[top].sum() / per_pixel.sum():.1%} of the rel MSE")
+    for i in order[:k]:
+        row, col = np.unravel_index(i, per_pixel.shape)
+        print(f"    pixel ({row}, {col}): reference indirect {truth[row, col, :3].mean():.4f}, "
+              f"sgreflect {ours[row, col, :3].mean():.4f}", flush=True)
 
 
 if __name__ == "__main__":
