@@ -89,8 +89,7 @@ def main():
 
 def print_worst(img, ref, ours, truth, k):
     """Where the rel MSE of img against ref sits: the worst 1 % of pixels' share, the k worst."""
-    img, ref = img[..., :3], ref[..., :3]
-    per_pixel = ((img - ref) ** 2 / (ref ** 2 + 0.01)).mean(axis=-1)
+    per_pixel = compare.relative_squared_error(img[..., :3], ref[..., :3]).mean(axis=-1)
     order = np.argsort(per_pixel, axis=None)[::-1]
     top = order[:max(1, per_pixel.size // 100)]
     print(f"    the worst 1 % of pixels hold {per_pixel.flat[top].sum() / per_pixel.sum():.1%} of the rel MSE")

@@ -37,10 +37,15 @@ def _pair(img, ref):
     return img, ref
 
 
+def relative_squared_error(img, ref, eps=0.01):
+    """(img − ref)² / (ref² + eps) per pixel and channel."""
+    img, ref = _pair(img, ref)
+    return (img - ref) ** 2 / (ref ** 2 + eps)
+
+
 def relative_mse(img, ref, eps=0.01):
     """mean((img − ref)² / (ref² + eps)) over all pixels and channels."""
-    img, ref = _pair(img, ref)
-    return float(np.mean((img - ref) ** 2 / (ref ** 2 + eps)))
+    return float(np.mean(relative_squared_error(img, ref, eps)))
 
 
 def relative_l1(img, ref):

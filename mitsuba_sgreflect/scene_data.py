@@ -422,8 +422,8 @@ def _split_crossed(scene, tris, settings, warned, smallest, hard_only, budget):
 
     out, src, capped = geometry.subdivide(tris, target, budget)
     if capped:
-        _warn_once(warned, f"max_triangles={settings.max_triangles} stopped the splitting of triangles "
-                           "that shadow boundaries cross (raise max_triangles)")
+        _warn_once(warned, f"the splitting of triangles that shadow boundaries cross stopped at {budget} "
+                           f"triangles (max_triangles={settings.max_triangles}; raise max_triangles)")
     return out, src
 
 
