@@ -24,7 +24,9 @@ a silhouette over its neighbours as it does in the direct pass and the path trac
 With ``cut_spacing`` > 1 (``SharedCutPass``) the pixel centres are shaded in three wavefronts:
 the cut points select their cuts and keep them, the pixels whose grid triangle lies on their own
 surface merge their corners' cuts, and the rest select their own (``cut_points``). The edge
-sub-samples that are shaded select their own.
+sub-samples that are shaded share cuts within their pixel (``SharedCutPass.shade_lone``): on the
+Cornell box, whose side walls are seen at grazing angles along their creases with the back wall,
+9068 of them selected a cut each, which took 7.8 of the indirect pass's 14 s.
 """
 from dataclasses import dataclass
 import logging
@@ -55,6 +57,9 @@ SHADED_PER_AXIS = 4
 
 #: Cut-point record entries (``cut.CutRecord``) held at once: 128 MiB on the device.
 RECORD_ENTRIES = 1 << 24
+#: Receivers that select cuts for the others of their group (``SharedCutPass.shade_lone``):
+#: three, the corners of a triangle, as the merge takes (``cut.merged_cut_radiance``).
+LONE_REPRESENTATIVES = 3
 
 log = logging.getLogger("sgreflect")
 
@@ -147,7 +152,7 @@ def render(shade_fn, surface_fn, sensor, edge_spp, shared=None):
     edge = edge_pixels(centres[1], centres[2])
     sub_samples = None                          # (edge, samples) for ``reconstruct``
     if k > 1 and edge.any():
-        values, px, py = _edge_samples(shade_fn, surface_fn, sensor, centres, edge, k)
+        values, px, py = _edge_samples(shade_fn, surface_fn, sensor, centres, edge, k, shared)
         img[edge] = values.mean(axis=1)         # a non-finite sub-sample is reported with its pixel below
         sub_samples = (edge, (np.where(np.isfinite(values), values, 0.0).reshape(-1, 3), px, py, k))
     bad = ~np.isfinite(img).all(axis=2)
@@ -223,7 +228,7 @@ def reconstruct(img, rfilter, edge=None, samples=None):
     return out
 
 
-def _edge_samples(shade_fn, surface_fn, sensor, centres, edge, k):
+def _edge_samples(shade_fn, surface_fn, sensor, centres, edge, k, shared=None):
     """(values (m, k^2, 3), film positions px, py (m k^2,) in pixels): the k x k sub-samples of
     each of the m `edge` pixels (their mean is the pixel's box-filtered light).
 
@@ -238,7 +243,8 @@ def _edge_samples(shade_fn, surface_fn, sensor, centres, edge, k):
     than a pixel, a grazing or strongly curved surface) are shaded, one in each cell of a
     SHADED_PER_AXIS^2 grid over the pixel and on each surface there; the others in the cell copy
     it (with 8 x 8 sub-samples the Cornell box's indirect pass took 48 s shading each of them,
-    26 s so, at the same error).
+    26 s so, at the same error). With a ``SharedCutPass`` the shaded sub-samples of a pixel on
+    one shape share cuts (``SharedCutPass.shade_lone``).
     centres: (light (h, w, 3), shape id (h, w), normal (h, w, 3), position (h, w, 3)) at the
     pixel centres."""
     light, sid, n, p = centres
@@ -274,7 +280,12 @@ def _edge_samples(shade_fn, surface_fn, sensor, centres, edge, k):
         own = (rep == lone) | ~cut_points.same_surface(s_sid[lone], s_n[lone], s_p[lone], s_sid[rep], s_n[rep],
                                                        s_p[rep], BORROW_COS)
         shaded = lone[own]
-        value[shaded] = _shade(shade_fn, sensor, px[shaded], py[shaded], (w, h))
+        if shared is None:
+            value[shaded] = _shade(shade_fn, sensor, px[shaded], py[shaded], (w, h))
+        else:
+            group = (shaded // (k * k)).astype(np.int64) << 32 | s_sid[shaded]
+            value[shaded] = shared.shade_lone(shade_fn, sensor, px[shaded], py[shaded], (w, h), group,
+                                              s_sid[shaded], s_n[shaded], s_p[shaded])
         copy = lone[~own]
         value[copy] = value[rep[~own]]
     return value.reshape(len(ex), k * k, 3), px, py
@@ -298,40 +309,89 @@ class SharedCutPass:
         y, x = (a.ravel() for a in np.mgrid[0:h, 0:w])
         img = np.zeros((h * w, 3))
 
-        # The cut points select their cuts and keep them, RECORD_ENTRIES record entries at a time.
+        # The cut points select their cuts and keep them.
         gx, gy = grid.points()
+        g = gy * w + gx
+        img[g], ids, counts = self._select(shade_fn, sensor, gx + 0.5, gy + 0.5, size)
+
+        # The other pixels: merged corner cuts where the three corners agree, else their own.
+        rest = np.nonzero(~grid.is_point(w, h).ravel())[0]
+        corners = grid.corners(x[rest], y[rest])
+        share = cut_points.usable(corners, sid[rest], n[rest], p[rest], sid[g], n[g], p[g], CREASE_COS)
+        share &= (counts[corners] > 0).all(axis=1)      # a corner facing away from the camera has no cut
+        q = rest[share]
+        img[q] = self._merge(shade_fn, sensor, x[q] + 0.5, y[q] + 0.5, size, ids, counts, corners[share])
+        own = rest[~share]
+        if len(own):
+            img[own] = _shade(shade_fn, sensor, x[own] + 0.5, y[own] + 0.5, size)
+        return img
+
+    def shade_lone(self, shade_fn, sensor, px, py, size, group, sid, n, p):
+        """Light (m, 3) at receivers that no cut points serve (film positions px, py; shape ids,
+        normals, positions of their first hits sid, n, p), close together within each `group`
+        (int keys: the shaded sub-samples of one edge pixel on one shape). A group of more than
+        LONE_REPRESENTATIVES receivers selects cuts at that many of them, spread over it (the
+        first, the middle and the last in their order), and the others merge those cuts where all
+        of them lie on their own piece of surface (``cut_points.same_surface``), as the pixels
+        between cut points do; the rest select their own."""
+        m, R = len(px), LONE_REPRESENTATIVES
+        light = np.zeros((m, 3))
+        order = np.argsort(group, kind='stable')
+        keys, start, count = np.unique(group[order], return_index=True, return_counts=True)
+        of = np.empty(m, np.int64)                  # each receiver's group
+        of[order] = np.repeat(np.arange(len(keys)), count)
+        big = count > R
+        reps = order[start[big, None] + np.round(np.linspace(0.0, 1.0, R)[None, :] * (count[big, None] - 1))
+                     .astype(np.int64)].ravel()
+        light[reps], ids, counts = self._select(shade_fn, sensor, px[reps], py[reps], size)
+        block = np.full(len(keys), -1)
+        block[big] = np.arange(big.sum())           # a big group's representatives: reps[R b : R b + R]
+        rows = block[of][:, None] * R + np.arange(R)[None, :]
+        is_rep = np.zeros(m, bool)
+        is_rep[reps] = True
+        c = np.nonzero(~is_rep & (block[of] >= 0))[0]
+        ok = cut_points.usable(rows[c], sid[c], n[c], p[c], sid[reps], n[reps], p[reps], BORROW_COS)
+        q = c[ok & (counts[rows[c]] > 0).all(axis=1)]
+        light[q] = self._merge(shade_fn, sensor, px[q], py[q], size, ids, counts, rows[q])
+        own = np.setdiff1d(np.nonzero(~is_rep)[0], q)
+        if len(own):
+            light[own] = _shade(shade_fn, sensor, px[own], py[own], size)
+        return light
+
+    def _select(self, shade_fn, sensor, px, py, size):
+        """Light (n, 3) at film positions (px, py), each receiver selecting its own cut and
+        keeping it, RECORD_ENTRIES record entries at a time, and the cuts: ids (n, width),
+        sorted by leaf position (``cut_points.sort_by_leaf``), and counts (n,) (0: the cut
+        visited more than cap elements and is lost, or there is no receiver)."""
         chunk = max(1, RECORD_ENTRIES // self.cap)
-        parts = []
-        for k in range(0, grid.size, chunk):
+        light, parts = np.zeros((len(px), 3)), []
+        for k in range(0, len(px), chunk):
             c = slice(k, k + chunk)
-            record = cut.CutRecord.empty(len(gx[c]), self.cap)
-            img[gy[c] * w + gx[c]] = _shade(shade_fn, sensor, gx[c] + 0.5, gy[c] + 0.5, size, record)
+            record = cut.CutRecord.empty(len(px[c]), self.cap)
+            light[c] = _shade(shade_fn, sensor, px[c], py[c], size, record)
             parts.append(record.selected())
+        if not parts:
+            return light, np.zeros((0, 1), np.uint32), np.zeros(0, np.int64)
         width = max(p[0].shape[1] for p in parts)
         ids = np.concatenate([np.pad(p[0], ((0, 0), (0, width - p[0].shape[1]))) for p in parts])
         counts = np.concatenate([p[1] for p in parts])
         lost = sum(p[2] for p in parts)
         if lost:
-            log.info("sgreflect: %d of %d cut points visited more than %d elements; the pixels around them "
-                     "select their own cuts", lost, grid.size, self.cap)
+            log.info("sgreflect: %d of %d receivers whose cuts others share visited more than %d elements; the "
+                     "receivers that would share them select their own", lost, len(px), self.cap)
+        return light, cut_points.sort_by_leaf(ids, counts, self.leaf_first), counts
 
-        # The other pixels: merged corner cuts where the three corners agree, else their own.
-        rest = np.nonzero(~grid.is_point(w, h).ravel())[0]
-        corners = grid.corners(x[rest], y[rest])
-        g = gy * w + gx
-        share = cut_points.usable(corners, sid[rest], n[rest], p[rest], sid[g], n[g], p[g], CREASE_COS)
-        share &= (counts[corners] > 0).all(axis=1)      # a corner facing away from the camera has no cut
-        if share.any():
-            ids = cut_points.sort_by_leaf(ids, counts, self.leaf_first)
-            # lanes in order of their largest corner cut: the merge loop runs as long as the
-            # longest lane of each SIMD packet, so lanes of like length share packets
-            order = np.argsort(counts[corners[share]].max(axis=1), kind='stable')
-            mine = corners[share][order]
+    @staticmethod
+    def _merge(shade_fn, sensor, px, py, size, ids, counts, rows):
+        """Light (n, 3) at film positions (px, py), each receiver evaluating the finest common
+        refinement of the three cuts rows (n, 3) of ``_select``'s ids and counts."""
+        light = np.zeros((len(px), 3))
+        if len(px):
+            # lanes in order of their largest cut: the merge loop runs as long as the longest lane
+            # of each SIMD packet, so lanes of like length share packets
+            order = np.argsort(counts[rows].max(axis=1), kind='stable')
+            mine = rows[order]
             shared = cut.SharedCuts(to_device(mi.UInt32, ids, np.uint32), to_device(mi.UInt32, counts, np.uint32),
                                     ids.shape[1], [to_device(mi.UInt32, mine[:, k], np.uint32) for k in range(3)])
-            q = rest[share][order]
-            img[q] = _shade(shade_fn, sensor, x[q] + 0.5, y[q] + 0.5, size, shared)
-        own = rest[~share]
-        if len(own):
-            img[own] = _shade(shade_fn, sensor, x[own] + 0.5, y[own] + 0.5, size)
-        return img
+            light[order] = _shade(shade_fn, sensor, px[order], py[order], size, shared)
+        return light

@@ -5,9 +5,11 @@ Conventions
 * ``a, b, c`` are the triangle's vertices *minus the receiver position* (world space
   ``mi.Vector3d``, not normalised, any winding, any scale).  Directions point from the receiver
   toward the triangle; results are in steradians (``sr``).
-* Everything is branch-free Dr.Jit code (``dr.select`` only; the Python loops over 3 edges x 3
-  quarter-segments x ``pieces`` are unrolled at trace time), so the functions can be called inside
-  a symbolic ``dr.while_loop`` and on arrays of any width.  ``pieces`` is a trace-time constant.
+* Everything is Dr.Jit code (``dr.select``; the Python loops over 3 edges x 3 quarter-segments
+  x ``pieces`` are unrolled at trace time; one symbolic ``dr.if_stmt`` skips the closed form of
+  the SG integral where a whole SIMD packet takes the Jensen form, about 5 % of the rough floor's
+  indirect pass, where 37 % of the integrals take it), so the functions can be called inside a
+  symbolic ``dr.while_loop`` and on arrays of any width.  ``pieces`` is a trace-time constant.
 * Degenerate input (zero area, sliver, coincident vertices, a vertex at the receiver, receiver in
   the triangle's plane) returns finite values >= 0; exactly coplanar input returns 0.
 * The input is rescaled internally by the largest vertex distance, so results are invariant
@@ -192,100 +194,108 @@ def sg_triangle_integral(a, b, c, axis, sharpness, pieces=3):
     e_j = -lam * (0.5 * r * dr.squared_norm(Gu - p) + dr.maximum(1.0 - r, 0.0))
     S_jensen = T.omega * dr.exp(e_j)
 
-    # ---- piecewise-linear profile in c (nodes k = 0..K, descending drop order) --------------
-    lam_s = dr.maximum(lam, 1e-300)
-    ilam = dr.rcp(lam_s)
-    e_hi = dr.select(anti, -lam * (1.0 + c_min), -lam * d_max)   # log of the peak value
-    U = dr.minimum(lspan, ucut)
-    uk = [U * ((k / K) ** 2) for k in range(K + 1)]
-    ck, wk = [], []
-    for k in range(K + 1):
-        dk = d_max + uk[k] * ilam                                   # 1 - c_k when sigma = +1
-        c_pos = 1.0 - dk
-        c_neg = c_min + uk[k] * ilam
-        c_k = dr.select(anti, c_neg, c_pos)
-        ck.append(c_k)
-        wk.append(dr.select(anti, (1.0 - c_neg) * (1.0 + c_neg), dk * (2.0 - dk)))  # 1 - c_k^2
-    coef = []   # per piece: alpha, beta, gamma of Phi_j(c) on its band, P_j below it
-    for j in range(K):
-        d = U * ((2 * j + 1) / (K * K))
-        small = d < 1e-2
-        M0 = -expm1_stable(-d)
-        M1 = M0 - d * (1.0 - M0)
-        ds = dr.select(small, 1.0, d)
-        Bc = 12.0 * (M1 - 0.5 * M0 * d) / (ds * ds * ds)
-        Ac = (M0 - 0.5 * Bc * d * d) / ds
-        Bs = -1.0 + d * (0.5 + d * (-0.15 + d * (1.0 / 30.0)))
-        As = 1.0 + d * d * (-1.0 / 12.0 + d * (1.0 / 30.0 - d * (1.0 / 120.0)))
-        A = dr.select(small, As, Ac)
-        B = dr.select(small, Bs, Bc)
-        base = dr.exp(e_hi - uk[j])
-        c_top = dr.select(anti, ck[j + 1], ck[j])        # upper end of the band in c
-        d_top = dr.select(anti, 1.0 - ck[j + 1], d_max + uk[j] * ilam)   # 1 - c_top, stable
-        v_top = dr.select(anti, d, 0.0)                  # drop v at c_top
-        # on the band F(c) = ftop - bb*w, w = c_top - c, so Phi_j(c) = ftop*w - bb/2*w^2
-        bb = -base * B * lam * sigma                     # dF/dc
-        ftop = base * (A + B * v_top)
-        coef.append((ftop, -0.5 * bb, d_top, 1.0 + c_top, base * M0 * ilam))
+    e_hi = dr.select(anti, -lam * (1.0 + c_min), -lam * d_max)       # log of the peak value
 
-    # ---- wedges ------------------------------------------------------------------------------
-    total = mi.Float64(0.0)
-    for ed in E:
-        m = ed["m"]
-        m2 = m * m
-        Mm = dr.sqrt(1.0 + m2)
-        mM = m * dr.rcp(Mm)
-        Tp = [_t_of_g(ck[k], wk[k], m) for k in range(K + 1)]     # quarters with cos = +g
-        Tm = [_t_of_g(-ck[k], wk[k], m) for k in range(K + 1)]    # quarters with cos = -g
-        psi0 = ed["psi0"]
-        psi1 = psi0 + ed["db"]
-        k0 = dr.floor(psi0 * (1.0 / _HP))
-        wsum = mi.Float64(0.0)
-        for s in range(3):
-            kk = k0 + s
-            base_psi = kk * _HP
-            lo = dr.maximum(psi0, base_psi)
-            hi = dr.minimum(psi1, base_psi + _HP)
-            act = hi > lo
-            xl = dr.clip(lo - base_psi, 0.0, _HP)
-            xh = dr.clip(hi - base_psi, 0.0, _HP)
-            qm = kk - 4.0 * dr.floor(kk * 0.25)
-            odd = (qm == 1.0) | (qm == 3.0)
-            neg = qm >= 2.0
-            gs = dr.select(neg, -1.0, 1.0)
-            ta = dr.select(odd, _HP - xh, xl)
-            tb = dr.select(odd, _HP - xl, xh)
-            tb = dr.select(act, tb, ta)
-            # per node: t, K1 = int (1 - g) dt, K2 = int (1 - g^2) dt (antiderivatives in
-            # cancellation-free atan2 forms)
-            tau, K1, K2 = [], [], []
-            for k in range(K + 1):
-                t = dr.clip(dr.select(neg, Tm[k], Tp[k]), ta, tb)
-                st, ct = dr.sincos(t)
-                R = dr.sqrt(m2 + st * st)
-                K1.append(dr.atan2(-m2 * ct, (st + R) * (ct * ct + R * st)))
-                K2.append(mM * dr.atan2(Mm * st, m * ct))
-                tau.append(t)
-            # orientation of the band in t: node j is at the larger t iff sigma*gs > 0
-            fl = dr.select((sigma * gs) > 0, 1.0, -1.0)
-            seg = mi.Float64(0.0)
-            for j in range(K):
-                ftop, hb, d_top, p_top, P = coef[j]
-                # w = c_top - gs*g = s1*(1 - g) + e0
-                e0 = dr.select(neg, p_top, -d_top)
-                s1 = gs
-                dt_ = tau[j] - tau[j + 1]
-                A1 = K1[j] - K1[j + 1]
-                A2 = 2.0 * A1 - (K2[j] - K2[j + 1])      # int (1 - g)^2
-                Iw = s1 * A1 + e0 * dt_
-                Iw2 = A2 + 2.0 * s1 * e0 * A1 + e0 * e0 * dt_
-                band = ftop * Iw + hb * Iw2
-                t_c0 = dr.select(anti, tau[j], tau[j + 1])           # t of the band's lower c
-                const = dr.select(neg, tb - t_c0, t_c0 - ta)
-                seg += fl * band + P * const
-            wsum += dr.select(act, seg, 0.0)
-        total += dr.select(ed["ok"], ed["sgn"] * wsum, 0.0)
+    # ---- the closed form where the Jensen form does not hold (a real branch: a packet whose
+    # lanes all take the Jensen form skips it) -------------------------------------------------
+    def closed_form():
+        # piecewise-linear profile in c (nodes k = 0..K, descending drop order)
+        lam_s = dr.maximum(lam, 1e-300)
+        ilam = dr.rcp(lam_s)
+        U = dr.minimum(lspan, ucut)
+        uk = [U * ((k / K) ** 2) for k in range(K + 1)]
+        ck, wk = [], []
+        for k in range(K + 1):
+            dk = d_max + uk[k] * ilam                                   # 1 - c_k when sigma = +1
+            c_pos = 1.0 - dk
+            c_neg = c_min + uk[k] * ilam
+            c_k = dr.select(anti, c_neg, c_pos)
+            ck.append(c_k)
+            wk.append(dr.select(anti, (1.0 - c_neg) * (1.0 + c_neg), dk * (2.0 - dk)))  # 1 - c_k^2
+        coef = []   # per piece: alpha, beta, gamma of Phi_j(c) on its band, P_j below it
+        for j in range(K):
+            d = U * ((2 * j + 1) / (K * K))
+            small = d < 1e-2
+            M0 = -expm1_stable(-d)
+            M1 = M0 - d * (1.0 - M0)
+            ds = dr.select(small, 1.0, d)
+            Bc = 12.0 * (M1 - 0.5 * M0 * d) / (ds * ds * ds)
+            Ac = (M0 - 0.5 * Bc * d * d) / ds
+            Bs = -1.0 + d * (0.5 + d * (-0.15 + d * (1.0 / 30.0)))
+            As = 1.0 + d * d * (-1.0 / 12.0 + d * (1.0 / 30.0 - d * (1.0 / 120.0)))
+            A = dr.select(small, As, Ac)
+            B = dr.select(small, Bs, Bc)
+            base = dr.exp(e_hi - uk[j])
+            c_top = dr.select(anti, ck[j + 1], ck[j])        # upper end of the band in c
+            d_top = dr.select(anti, 1.0 - ck[j + 1], d_max + uk[j] * ilam)   # 1 - c_top, stable
+            v_top = dr.select(anti, d, 0.0)                  # drop v at c_top
+            # on the band F(c) = ftop - bb*w, w = c_top - c, so Phi_j(c) = ftop*w - bb/2*w^2
+            bb = -base * B * lam * sigma                     # dF/dc
+            ftop = base * (A + B * v_top)
+            coef.append((ftop, -0.5 * bb, d_top, 1.0 + c_top, base * M0 * ilam))
 
+        # wedges
+        total = mi.Float64(0.0)
+        for ed in E:
+            m = ed["m"]
+            m2 = m * m
+            Mm = dr.sqrt(1.0 + m2)
+            mM = m * dr.rcp(Mm)
+            Tp = [_t_of_g(ck[k], wk[k], m) for k in range(K + 1)]     # quarters with cos = +g
+            Tm = [_t_of_g(-ck[k], wk[k], m) for k in range(K + 1)]    # quarters with cos = -g
+            psi0 = ed["psi0"]
+            psi1 = psi0 + ed["db"]
+            k0 = dr.floor(psi0 * (1.0 / _HP))
+            wsum = mi.Float64(0.0)
+            for s in range(3):
+                kk = k0 + s
+                base_psi = kk * _HP
+                lo = dr.maximum(psi0, base_psi)
+                hi = dr.minimum(psi1, base_psi + _HP)
+                act = hi > lo
+                xl = dr.clip(lo - base_psi, 0.0, _HP)
+                xh = dr.clip(hi - base_psi, 0.0, _HP)
+                qm = kk - 4.0 * dr.floor(kk * 0.25)
+                odd = (qm == 1.0) | (qm == 3.0)
+                neg = qm >= 2.0
+                gs = dr.select(neg, -1.0, 1.0)
+                ta = dr.select(odd, _HP - xh, xl)
+                tb = dr.select(odd, _HP - xl, xh)
+                tb = dr.select(act, tb, ta)
+                # per node: t, K1 = int (1 - g) dt, K2 = int (1 - g^2) dt (antiderivatives in
+                # cancellation-free atan2 forms)
+                tau, K1, K2 = [], [], []
+                for k in range(K + 1):
+                    t = dr.clip(dr.select(neg, Tm[k], Tp[k]), ta, tb)
+                    st, ct = dr.sincos(t)
+                    R = dr.sqrt(m2 + st * st)
+                    K1.append(dr.atan2(-m2 * ct, (st + R) * (ct * ct + R * st)))
+                    K2.append(mM * dr.atan2(Mm * st, m * ct))
+                    tau.append(t)
+                # orientation of the band in t: node j is at the larger t iff sigma*gs > 0
+                fl = dr.select((sigma * gs) > 0, 1.0, -1.0)
+                seg = mi.Float64(0.0)
+                for j in range(K):
+                    ftop, hb, d_top, p_top, P = coef[j]
+                    # w = c_top - gs*g = s1*(1 - g) + e0
+                    e0 = dr.select(neg, p_top, -d_top)
+                    s1 = gs
+                    dt_ = tau[j] - tau[j + 1]
+                    A1 = K1[j] - K1[j + 1]
+                    A2 = 2.0 * A1 - (K2[j] - K2[j + 1])      # int (1 - g)^2
+                    Iw = s1 * A1 + e0 * dt_
+                    Iw2 = A2 + 2.0 * s1 * e0 * A1 + e0 * e0 * dt_
+                    band = ftop * Iw + hb * Iw2
+                    t_c0 = dr.select(anti, tau[j], tau[j + 1])           # t of the band's lower c
+                    const = dr.select(neg, tb - t_c0, t_c0 - ta)
+                    seg += fl * band + P * const
+                wsum += dr.select(act, seg, 0.0)
+            total += dr.select(ed["ok"], ed["sgn"] * wsum, 0.0)
+
+        return total
+
+    closed = ~(lspan < _USMALL) & T.valid & ~(anti & (lam > _ANTI_LAMBDA))
+    total = dr.if_stmt((), closed, closed_form, lambda: mi.Float64(0.0))
     S_closed = dr.clip(total, 0.0, T.omega * dr.exp(e_hi))
     S = dr.select(lspan < _USMALL, S_jensen, S_closed)
     S = dr.select(anti & (lam > _ANTI_LAMBDA), 0.0, S)

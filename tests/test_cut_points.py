@@ -158,3 +158,73 @@ def test_shared_cuts_agree_with_brute_force(ball, spacing):
 def test_cut_spacing_is_checked():
     with pytest.raises(Exception, match="cut_spacing"):
         mi.load_dict({"type": "sgreflect", "cut_spacing": 0})
+
+
+def test_edge_sub_samples_share_cuts_and_agree_with_brute_force(monkeypatch):
+    """The shaded sub-samples of an edge pixel on one surface share the cuts of three of them
+    (``SharedCutPass.shade_lone``): on the Cornell box at 24 x 24 (nearly every pixel an edge
+    pixel, the side walls seen at grazing angles), its edge pixels are as close to brute force
+    as with a cut selected at every sub-sample (1.2 x its rel L1 + 0.2 %)."""
+    from pathlib import Path
+    from mitsuba_sgreflect import compare
+    scene = compare.load_scene(Path(__file__).resolve().parent.parent / "scenes" / "cornell_glossy.xml",
+                               {"resx": 24, "resy": 24})
+    base = {"type": "sgreflect", "direct": False, "max_triangles": 3000}
+    brute = render(scene, {**base, "tree_threshold": 10 ** 9}, 1)
+    merged = []
+    merge = indirect_pass.SharedCutPass._merge
+
+    def counted(*args):
+        merged.append(len(args[3]))
+        return merge(*args)
+    monkeypatch.setattr(indirect_pass.SharedCutPass, "_merge", staticmethod(counted))
+    shared = render(scene, base, 1)
+    edge_merges = sum(merged[1:])                   # the first merge is the pixel centres'
+    monkeypatch.setattr(indirect_pass.SharedCutPass, "shade_lone",
+                        lambda self, shade_fn, sensor, px, py, size, *rest: indirect_pass._shade(shade_fn, sensor, px,
+                                                                                                 py, size))
+    own = render(scene, base, 1)
+    integ = mi.load_dict(base)
+    integ.prepare(scene)
+    sid, normal, _ = indirect_pass._surfaces(lambda ray: integ._surface(scene, ray), scene.sensors()[0],
+                                             *(a.ravel() + 0.5 for a in np.mgrid[0:24, 0:24][::-1]), (24, 24))
+    edge = indirect_pass.edge_pixels(sid.reshape(24, 24), normal.reshape(24, 24, 3))
+    l1, l1_own = relative_l1(shared[edge], brute[edge]), relative_l1(own[edge], brute[edge])
+    print(f"{edge.sum()} edge pixels, {edge_merges} sub-samples merged shared cuts: rel L1 vs brute {l1:.4f} "
+          f"(a cut at every shaded sub-sample {l1_own:.4f})")
+    assert edge_merges > 100
+    assert np.isfinite(shared).all() and (shared >= 0).all()
+    assert l1 < 1.2 * l1_own + 0.002
+
+
+def test_lone_receivers_merge_the_cuts_of_their_own_groups_representatives(monkeypatch):
+    """``shade_lone``'s bookkeeping: a group of more than three selects cuts at its first, middle
+    and last receivers, its others merge exactly those three where all three lie on their own
+    piece of surface, and the rest (small groups, a representative on another surface) select
+    their own."""
+    monkeypatch.setattr(indirect_pass.SharedCutPass, "_select", lambda self, fn, sensor, px, py, size: (
+        np.zeros((len(px), 3)), np.arange(len(px), dtype=np.uint32)[:, None], np.ones(len(px), np.int64)))
+    used = {}
+
+    def merge(fn, sensor, px, py, size, ids, counts, rows):
+        used.update({int(x): sorted(int(v) for v in ids[r, 0]) for x, r in zip(px, rows)})
+        return np.zeros((len(px), 3))
+    monkeypatch.setattr(indirect_pass.SharedCutPass, "_merge", staticmethod(merge))
+    own = []
+    monkeypatch.setattr(indirect_pass, "_shade", lambda fn, sensor, px, py, size, cuts=None: (
+        own.extend(int(x) for x in px), np.zeros((len(px), 3)))[1])
+    # receivers 0..11 on the plane z = 0: group 7 holds 0, 2, 4, 6, 8 (8 on a crease: its normal is
+    # 45 degrees off), group 3 holds 1, 3, 5, 7, 9, 11, group 5 holds 10
+    group = np.array([7, 3, 7, 3, 7, 3, 7, 3, 7, 3, 5, 3])
+    m = len(group)
+    px = np.arange(m, dtype=np.float64)
+    n = np.tile([0.0, 0.0, 1.0], (m, 1))
+    n[8] = [0.0, np.sqrt(0.5), np.sqrt(0.5)]
+    p = np.stack([px * 0.01, np.zeros(m), np.zeros(m)], axis=1)
+    indirect_pass.SharedCutPass(4, 8, np.zeros(1, np.int64)).shade_lone(
+        None, None, px, px, (16, 16), group, np.zeros(m, np.uint32), n, p)
+    # representatives in the order _select saw them: group 3's (1, 5, 11), then group 7's (0, 4, 8),
+    # of which 8 lies across the crease from 2 and 6
+    assert used == {3: [0, 1, 2], 7: [0, 1, 2], 9: [0, 1, 2]}
+    assert sorted(own) == [2, 6, 10]
+
