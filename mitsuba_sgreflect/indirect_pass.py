@@ -26,7 +26,7 @@ the cut points select their cuts and keep them, the pixels whose grid triangle l
 surface merge their corners' cuts, and the rest select their own (``cut_points``). The edge
 sub-samples that are shaded share cuts within their pixel (``SharedCutPass.shade_lone``): on the
 Cornell box, whose side walls are seen at grazing angles along their creases with the back wall,
-9068 of them selected a cut each, which took 7.8 of the indirect pass's 14 s.
+9068 of them selected a cut each, about 7.8 s of the render's 14 s at 1 spp.
 """
 from dataclasses import dataclass
 import logging
