@@ -336,15 +336,14 @@ class SharedCutPass:
         between cut points do; the rest select their own."""
         m, R = len(px), LONE_REPRESENTATIVES
         light = np.zeros((m, 3))
-        order = np.argsort(group, kind='stable')
-        keys, start, count = np.unique(group[order], return_index=True, return_counts=True)
-        of = np.empty(m, np.int64)                  # each receiver's group
-        of[order] = np.repeat(np.arange(len(keys)), count)
+        _, of, count = np.unique(group, return_inverse=True, return_counts=True)   # of: each one's group
+        order = np.argsort(of, kind='stable')       # group by group, each in its receivers' order
+        start = np.cumsum(count) - count
         big = count > R
         reps = order[start[big, None] + np.round(np.linspace(0.0, 1.0, R)[None, :] * (count[big, None] - 1))
                      .astype(np.int64)].ravel()
         light[reps], ids, counts = self._select(shade_fn, sensor, px[reps], py[reps], size)
-        block = np.full(len(keys), -1)
+        block = np.full(len(count), -1)
         block[big] = np.arange(big.sum())           # a big group's representatives: reps[R b : R b + R]
         rows = block[of][:, None] * R + np.arange(R)[None, :]
         is_rep = np.zeros(m, bool)

@@ -294,9 +294,9 @@ def sg_triangle_integral(a, b, c, axis, sharpness, pieces=3):
 
         return total
 
-    closed = ~(lspan < _USMALL) & T.valid & ~(anti & (lam > _ANTI_LAMBDA))
-    total = dr.if_stmt((), closed, closed_form, lambda: mi.Float64(0.0))
-    S_closed = dr.clip(total, 0.0, T.omega * dr.exp(e_hi))
-    S = dr.select(lspan < _USMALL, S_jensen, S_closed)
-    S = dr.select(anti & (lam > _ANTI_LAMBDA), 0.0, S)
+    jensen = lspan < _USMALL
+    vanishing = anti & (lam > _ANTI_LAMBDA)
+    total = dr.if_stmt((), ~jensen & ~vanishing & T.valid, closed_form, lambda: mi.Float64(0.0))
+    S = dr.select(jensen, S_jensen, dr.clip(total, 0.0, T.omega * dr.exp(e_hi)))
+    S = dr.select(vanishing, 0.0, S)
     return dr.select(T.valid, S, 0.0)
