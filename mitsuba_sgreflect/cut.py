@@ -9,10 +9,16 @@ directions toward its bounding box (axis a_b, half-angle beta_b):
   radiance and merged reflected lobes (``tree.node_lobes``); each of the four terms is then one
   closed-form SG inner product (the product with the receiver's lobe first, for glossy receivers);
 - the **bound** [lo, hi] holds every member's value: the solid angle between
-  A max(0, cos(angle(n_N, -a_b) + cone_N + beta_b)) / d_max^2 and A / d_min^2, the lobes between their
-  values at the nearest and farthest angle the members' axes (within their cone) make with the
-  direction cone, at the sharpness range's ends and the smallest stretch of the warped lobes (the
-  exact extremes over azimuth, ``sg.stretched_sg_max`` / ``_min``), the reflectors' outgoing factor G1(n.r)/(n.r)
+  A max(0, cos(angle(n_N, -a_b) + cone_N + beta_b)) / d_max^2 and A cos(max(0, angle(n_N, -a_b) -
+  cone_N - beta_b)) / d_min^2 (a member's solid angle is at most its area times its largest
+  cosine toward x over its nearest distance squared); the isotropic lobes (glossy -> glossy)
+  between their values at the nearest and farthest angle the members' axes (within their cone)
+  make with the direction cone, at the sharpness range's ends; the stretched (warped) lobes
+  within both the extremes over azimuth at those angles (``sg.stretched_sg_max`` / ``_min``) and
+  their range over the direction cone in the node's frame, which holds the members' frames
+  turned by up to ``sg.frame_turn`` (``sg.stretched_sg_range``: the azimuth-free bound is up to
+  (1/s)^3 loose for a lobe stretched by s, and does not tighten as the node shrinks); the
+  reflectors' outgoing factor G1(n.r)/(n.r)
   between its values at the ends of the range of n.r over the normal cone (``_NodeView.outgoing``),
   and the radiance between the members' min and max.
   The receiver's smooth factors are taken at the node (as in the paper; visibility is ignored), and
@@ -138,7 +144,8 @@ class _NodeView:
     front_certain: mi.Bool
     back_certain: mi.Bool
     omega: mi.Float         # estimated solid angle |S . r| / d^2 (S = sum of A n)
-    omega_hi: mi.Float
+    omega_hi_front: mi.Float
+    omega_hi_back: mi.Float
     omega_lo_front: mi.Float
     omega_lo_back: mi.Float
     mask_sharpness: mi.Float
@@ -151,6 +158,7 @@ class _NodeView:
     normal_angle: mi.Float  # angle between the node's normal and the box axis toward the receiver
     normal_spread: mi.Float  # bound on how far the members' (shading) normals and directions
                              # toward the receiver deviate from those two
+    normal_cone: mi.Float   # half-angle of the cone about the node's normal holding the members'
 
     def outgoing(self, front, alpha, ggx):
         """Estimate, lower and upper bound of the reflectors' outgoing factor G1(n.r)/(n.r) toward
@@ -193,6 +201,8 @@ def _view(b, n, rec, active):
     spread = beta_b + cone
     half = 0.5 * dr.pi
     omega_lo = lambda angle: area * dr.maximum(dr.cos(dr.minimum(angle, dr.pi)), 0.0) / (d_max * d_max)
+    omega_hi = lambda angle: dr.select(inside, OMEGA_INSIDE,
+                                       area * dr.cos(dr.clip(angle, 0.0, half)) / (d_min * d_min))
 
     # covariance across the line of sight -> sharpness of the mask (lambda_N = d^2 / sigma_perp^2)
     xx, yy, zz, xy, xz, yz = cov
@@ -212,13 +222,13 @@ def _view(b, n, rec, active):
         r=r, a_b=a_b, beta_b=beta_b, inside=inside, behind=behind, front=dr.dot(normal, -r) > 0,
         front_possible=theta - spread < half, back_possible=theta + spread > half,
         front_certain=theta + spread < half, back_certain=theta - spread > half,
-        omega=omega, omega_hi=dr.select(inside, OMEGA_INSIDE, area / (d_min * d_min)),
+        omega=omega, omega_hi_front=omega_hi(theta - spread), omega_hi_back=omega_hi(dr.pi - theta - spread),
         omega_lo_front=omega_lo(theta + spread), omega_lo_back=omega_lo(dr.pi - theta + spread),
         mask_sharpness=lam_n, mask_scale=mask_scale,
         cos_x=dr.maximum(dr.dot(rec.n, r), 0.0),
         cos_x_lo=dr.maximum(dr.cos(dr.minimum(delta_n + beta_b, dr.pi)), 0.0),
         cos_x_hi=dr.cos(dr.maximum(delta_n - beta_b, 0.0)),
-        w_hi=w_hi, cos_normal=-dr.dot(normal, r), normal_angle=theta, normal_spread=spread)
+        w_hi=w_hi, cos_normal=-dr.dot(normal, r), normal_angle=theta, normal_spread=spread, normal_cone=cone)
 
 
 def _mask_integral(V, axis, sharpness, stretch=None):
@@ -255,9 +265,15 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
     # the glossy -> glossy product, isotropic with their amplitudes times rec.lobe_iso
     delta_x = sg.angle_between(V.a_b, rec.lobe_axis)
     k = rec.lobe_stretch.s
-    gx_hi = [sg.stretched_sg_max(lam, k, delta_x - V.beta_b) for lam in rec.lobe_sharpness]
-    gx_lo = [sg.stretched_sg_min(lam, k, delta_x + V.beta_b) for lam in rec.lobe_sharpness]
-    iso_hi, iso_lo = dr.maximum(rec.lobe_iso, 1.0), dr.minimum(rec.lobe_iso, 1.0)
+
+    def stretched_range(lam):
+        lo, hi = sg.stretched_sg_range(lam, lam, k, k, rec.lobe_stretch, rec.lobe_axis, V.a_b, V.beta_b)
+        return (dr.maximum(lo, sg.stretched_sg_min(lam, k, delta_x + V.beta_b)),
+                dr.minimum(hi, sg.stretched_sg_max(lam, k, delta_x - V.beta_b)))
+    gx_stretched = [stretched_range(lam) for lam in rec.lobe_sharpness] if fx['diffuse_glossy'] else []
+    gx_iso = [(sg.sg_at_angle(lam, delta_x + V.beta_b), sg.sg_at_angle(lam, delta_x - V.beta_b))
+              for lam in rec.lobe_sharpness] if fx['glossy_glossy'] else []
+    x_iso_hi, x_iso_lo = dr.maximum(rec.lobe_iso, 1.0), dr.minimum(rec.lobe_iso, 1.0)
 
     def add(estimate, lo, hi, on):
         nonlocal est, lo_sum, hi_sum
@@ -270,18 +286,19 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
         (mf, lf, hf), (mb, lb, hb) = side('front'), side('back')
         eta = dr.gather(mi.Float, b['tri_diffuse_eta'], rep, active)
         Ld = dr.select(V.front, mf, mb) * transmission(dr.abs(dr.dot(V.r, normal)), eta)
-        Ld_hi = dr.maximum(dr.select(V.front_possible, hf, 0.0), dr.select(V.back_possible, hb, 0.0))
+        Ld_hi_omega = dr.maximum(dr.select(V.front_possible, hf * V.omega_hi_front, 0.0),
+                                 dr.select(V.back_possible, hb * V.omega_hi_back, 0.0))
         Ld_lo_omega = dr.select(V.front_certain, lf * V.omega_lo_front, 0.0) + \
             dr.select(V.back_certain, lb * V.omega_lo_back, 0.0)
         if fx['diffuse_diffuse']:
             f = diffuse_w * V.cos_x
-            add(Ld * f * V.omega, diffuse_w * V.cos_x_lo * Ld_lo_omega, diffuse_w * V.cos_x_hi * Ld_hi * V.omega_hi,
+            add(Ld * f * V.omega, diffuse_w * V.cos_x_lo * Ld_lo_omega, diffuse_w * V.cos_x_hi * Ld_hi_omega,
                 active & dr.any(rec.diffuse > 0))
         if fx['diffuse_glossy']:
-            for lam, mu, hi_k, lo_k in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_hi, gx_lo):
+            for lam, mu, (lo_k, hi_k) in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_stretched):
                 mask = _mask_integral(V, rec.lobe_axis, lam, rec.lobe_stretch)
                 mu_r = mu * held_blend(rec.lobe_shape(V.r, lam, True), mask, lam)
-                add(Ld * H * mu_r * mask, H * mu_r * lo_k * Ld_lo_omega, H_hi * mu_r * hi_k * Ld_hi * V.omega_hi,
+                add(Ld * H * mu_r * mask, H * mu_r * lo_k * Ld_lo_omega, H_hi * mu_r * hi_k * Ld_hi_omega,
                     active & dr.any(rec.specular > 0) & (mu > 0))
 
     if fx['glossy_diffuse'] or fx['glossy_glossy']:
@@ -302,18 +319,25 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
             seen = dr.select(front, V.front, ~V.front)
             omega_lo = dr.select(front & V.front_certain, V.omega_lo_front,
                                  dr.select(~front & V.back_certain, V.omega_lo_back, 0.0))
-            omega_hi = dr.select(possible, V.omega_hi, 0.0)
+            omega_hi = dr.select(possible, dr.select(front, V.omega_hi_front, V.omega_hi_back), 0.0)
             out, out_lo, out_hi = V.outgoing(front, alpha, ggx)
             A, A_lo, A_hi = dr.select(seen, A * out, 0.0), A_lo * out_lo, A_hi * out_hi
             delta_r = sg.angle_between(V.a_b, axis)
-            spread = V.beta_b + g(mi.Float, 'cone')
-            stretch_lo = g(mi.Float, 'stretch_lo')
+            cone = g(mi.Float, 'cone')
+            spread = V.beta_b + cone
+            stretch_lo, stretch_hi = g(mi.Float, 'stretch_lo'), dr.maximum(g(mi.Float, 'stretch_hi'), g(mi.Float, 'stretch_lo'))
             stretch = sg.WarpStretch.of(axis, normal, g(mi.Float, 'stretch'))
             # the merged lobe's shape factor toward the node's centre (over the part of the lobe
             # the node's mask holds) scales estimate and bound alike
             shape = shape_factor(b, s, on, axis, dr.select(front, normal, -normal), lam, alpha, ggx)
-            gr_hi = sg.stretched_sg_max(lam_lo, stretch_lo, delta_r - spread)
-            gr_lo = sg.stretched_sg_min(lam_hi, stretch_lo, delta_r + spread)
+            # the members' lobes over the direction cone: stretched (glossy -> diffuse) within
+            # both the any-azimuth bound and the one in the node's frame, which holds the
+            # members' frames turned by up to sg.frame_turn; isotropic (glossy -> glossy)
+            lo_c, hi_c = sg.stretched_sg_range(lam_lo, lam_hi, stretch_lo, stretch_hi, stretch, axis, V.a_b, V.beta_b,
+                                               cone, sg.frame_turn(axis, normal, cone, V.normal_cone))
+            gr_hi = dr.minimum(hi_c, sg.stretched_sg_max(lam_lo, stretch_lo, delta_r - spread))
+            gr_lo = dr.maximum(lo_c, sg.stretched_sg_min(lam_hi, stretch_lo, delta_r + spread))
+            gi_lo, gi_hi = sg.sg_at_angle(lam_hi, delta_r + spread), sg.sg_at_angle(lam_lo, delta_r - spread)
             sums = [mi.Color3f(0.0), mi.Color3f(0.0), mi.Color3f(0.0)]
 
             def term(factor, estimate, lo, hi, on_t):
@@ -326,12 +350,12 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
                      A_lo * diffuse_w * V.cos_x_lo * gr_lo * omega_lo, A_hi * diffuse_w * V.cos_x_hi * gr_hi * omega_hi,
                      on & dr.any(rec.diffuse > 0))
             if fx['glossy_glossy']:
-                for lam_x, mu, hi_k, lo_k, R_x in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_hi, gx_lo, shape_x):
+                for lam_x, mu, (lo_k, hi_k), R_x in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_iso, shape_x):
                     p, lam_p, log_mu = sg.sg_product(axis, lam, rec.lobe_axis, lam_x)
                     mask = dr.exp(log_mu) * _mask_integral(V, p, lam_p)
                     shapes = shape(V.r, None, mask) * held_blend(R_x, mask, lam_x)
-                    term(shapes, A * H * mu * rec.lobe_iso * mask, A_lo * H * mu * iso_lo * lo_k * gr_lo * omega_lo,
-                         A_hi * H_hi * mu * iso_hi * hi_k * gr_hi * omega_hi,
+                    term(shapes, A * H * mu * rec.lobe_iso * mask, A_lo * H * mu * x_iso_lo * lo_k * gi_lo * omega_lo,
+                         A_hi * H_hi * mu * x_iso_hi * hi_k * gi_hi * omega_hi,
                          on & dr.any(rec.specular > 0) & (mu > 0))
             return s + 1, est + sums[0], lo_sum + sums[1], hi_sum + sums[2]
         _, est, lo_sum, hi_sum = dr.while_loop((mi.UInt32(0), est, lo_sum, hi_sum),

@@ -228,7 +228,7 @@ def prepare(scene, settings: Settings) -> SceneData:
         for stat, values in zip(('', '_lo', '_hi'), radiance):
             b[f'radiance_{name}{stat}'] = f32(values[:, side])
     for name in ('axis', 'sharpness', 'amplitude', 'amplitude_lo', 'amplitude_hi', 'sharpness_lo',
-                 'sharpness_hi', 'stretch', 'stretch_lo', 'cone'):
+                 'sharpness_hi', 'stretch', 'stretch_lo', 'stretch_hi', 'cone'):
         values = getattr(lobes, name)
         b['lobe_' + name] = f32(np.where(np.isfinite(values), values, 3e38))
     # per inner node

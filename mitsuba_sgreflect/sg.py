@@ -168,6 +168,27 @@ class WarpStretch:
         return v + (s - 1.0) * dr.dot(v, t) * t + (1.0 / s - 1.0) * dr.dot(v, b) * b
 
 
+def frame_turn(axis, normal, axis_turn, normal_turn):
+    """Largest angle (rad) by which the frame vectors t, b of ``WarpStretch.of(axis', normal')``
+    differ from those of ``WarpStretch.of(axis, normal)`` for any axis' within `axis_turn` of
+    `axis` and normal' within `normal_turn` of `normal` (pi where no bound holds).
+
+    b is the pole of the great circle through the normal and the axis, gamma apart: moving one of
+    them by eps turns that circle about the other by at most asin(sin eps / sin gamma') (the law of
+    sines), gamma' the smallest separation on the way; t = b x axis turns by at most as much as
+    the chords of b's and the axis's turns add up to."""
+    gamma = angle_between(axis, normal)
+    reach = axis_turn + normal_turn
+    sin_min = dr.minimum(dr.sin(gamma - reach), dr.sin(gamma + reach))
+    valid = (gamma - reach > 0) & (gamma + reach < dr.pi)
+    r_n = dr.sin(normal_turn) / dr.maximum(sin_min, 1e-30)
+    r_p = dr.sin(axis_turn) / dr.maximum(sin_min, 1e-30)
+    valid &= (r_n < 1) & (r_p < 1)
+    turn_b = dr.asin(dr.minimum(r_n, 1.0)) + dr.asin(dr.minimum(r_p, 1.0))
+    chord = dr.sin(0.5 * turn_b) + dr.sin(0.5 * axis_turn)
+    return dr.select(valid & (chord < 1), 2.0 * dr.asin(dr.minimum(chord, 1.0)), dr.pi)
+
+
 def stretched_sg_log(w, axis, sharpness, stretch):
     """log of the unit SG of `sharpness` around `axis`, stretched by `stretch` (``WarpStretch``;
     None: isotropic), toward the unit direction w: lambda (w'.p - 1) - 3 log |M^-1 w|."""
@@ -229,6 +250,84 @@ def stretched_sg_min(sharpness, s, angle):
     front = sg_at_angle(sharpness, theta_b) * jacobian * dr.sqrt(jacobian)
     behind = sg_at_angle(sharpness, dr.atan2(s * sin_a, cos_a)) * s * s * s
     return dr.select(angle <= 0.5 * dr.pi, front, behind)
+
+
+def _dot_range(cone_axis, cone_angle, x, turn):
+    """(lowest, highest) angle (rad) between a direction within `cone_angle` of `cone_axis` and a
+    unit vector within `turn` of x."""
+    angle = angle_between(cone_axis, x)
+    return dr.maximum(angle - cone_angle - turn, 0.0), dr.minimum(angle + cone_angle + turn, dr.pi)
+
+
+def _square_range(angles):
+    """(lowest, highest) cos^2 over an angle range (rad) within [0, pi]."""
+    lo, hi = angles
+    c_lo, c_hi = dr.square(dr.cos(lo)), dr.square(dr.cos(hi))
+    across = (lo <= 0.5 * dr.pi) & (hi >= 0.5 * dr.pi)
+    return dr.select(across, 0.0, dr.minimum(c_lo, c_hi)), dr.maximum(c_lo, c_hi)
+
+
+def _sin2_max(angles):
+    """Highest sin^2 over an angle range (rad) within [0, pi]."""
+    lo, hi = angles
+    across = (lo <= 0.5 * dr.pi) & (hi >= 0.5 * dr.pi)
+    return dr.select(across, 1.0, dr.maximum(dr.square(dr.sin(lo)), dr.square(dr.sin(hi))))
+
+
+def _convex_range(c1, c2, q_lo, q_hi):
+    """(lowest, highest) of c1 q + c2 / q over q in [q_lo, q_hi] (c1, c2 >= 0, q_lo > 0): convex in q,
+    lowest at sqrt(c2 / c1) clipped into the range, highest at an end."""
+    f = lambda q: c1 * q + c2 / q
+    q_min = dr.clip(dr.sqrt(c2 / dr.maximum(c1, 1e-30)), q_lo, q_hi)
+    return f(q_min), dr.maximum(f(q_lo), f(q_hi))
+
+
+def stretched_sg_range(sharpness_lo, sharpness_hi, s_lo, s_hi, stretch, axis, cone_axis, cone_angle,
+                       turn_axis=0.0, turn_frame=0.0):
+    """(lowest, highest) value of a unit SG stretched as ``WarpStretch`` `stretch` (frame t, b around
+    `axis`) over the directions within `cone_angle` (rad) of `cone_axis`, for every such lobe whose
+    sharpness lies in [sharpness_lo, sharpness_hi], stretch in [s_lo, s_hi] (within (0, 1]), axis
+    within `turn_axis` of `axis` and frame vectors t, b within `turn_frame` of the given ones.
+
+    ``stretched_sg_max`` / ``_min`` bound the lobe at a range of angles from its axis in any
+    azimuth, which a narrow cone across the stretch does not need: there the lobe is up to
+    (1/s)^3 apart between azimuths. Here, with w = u p + v t + z b and q = s^2, the lobe is
+    exp(lambda (u / L - 1)) / L^3, L^2 = |M^-1 w|^2 = u^2 + q v^2 + z^2 / q = 1 + (q - 1) v^2 +
+    (1/q - 1) z^2, and u, v^2, z^2 range over the cone as the angles between it and p, t, b do:
+    both forms of L^2 - 1 are bounded by their terms' ranges (each convex in q), the tighter of
+    the two is taken, and L^2 lies within [q_lo, 1/q_lo] whatever w is. The bound tightens to the
+    lobe's value as the cone and the turns shrink. 1 - u / L is formed from the half-angle's
+    sine, so sharp lobes near their axis keep their precision. Where the frame is undefined
+    (t = b = 0) the lobe is isotropic (L = 1) with turn_frame 0, and the members' frames may be
+    any with turn_frame > 0."""
+    q_lo, q_hi = s_lo * s_lo, s_hi * s_hi
+    framed = dr.squared_norm(stretch.b) > 0
+    unknown = ~framed & (turn_frame > 0)        # the members' frames may be any
+    u_angles = _dot_range(cone_axis, cone_angle, axis, turn_axis)
+    v2_lo, v2_hi = _square_range(_dot_range(cone_axis, cone_angle, stretch.t, turn_frame))
+    z2_lo, z2_hi = _square_range(_dot_range(cone_axis, cone_angle, stretch.b, turn_frame))
+    v2_lo, z2_lo = dr.select(unknown, 0.0, v2_lo), dr.select(unknown, 0.0, z2_lo)
+    v2_hi, z2_hi = dr.select(unknown, 1.0, v2_hi), dr.select(unknown, 1.0, z2_hi)
+    sin2_hi = _sin2_max(u_angles)
+    sin2_lo = 1.0 - _square_range(u_angles)[1]
+    # L^2 - 1 from the first form (u^2 - 1 = -sin^2) and from the second
+    a_lo, a_hi = _convex_range(v2_lo, z2_lo, q_lo, q_hi), _convex_range(v2_hi, z2_hi, q_lo, q_hi)
+    b_lo = _convex_range(v2_hi, z2_lo, q_lo, q_hi)[0] - v2_hi - z2_lo
+    b_hi = _convex_range(v2_lo, z2_hi, q_lo, q_hi)[1] - v2_lo - z2_hi
+    m_lo = dr.maximum(dr.maximum(a_lo[0] - sin2_hi, b_lo), q_lo - 1.0)
+    m_hi = dr.minimum(dr.minimum(a_hi[1] - sin2_lo, b_hi), 1.0 / q_lo - 1.0)
+    isotropic = ~framed & ~unknown
+    m_lo, m_hi = dr.select(isotropic, 0.0, m_lo), dr.select(isotropic, 0.0, dr.maximum(m_hi, m_lo))
+    L_lo, L_hi = dr.sqrt(1.0 + m_lo), dr.sqrt(1.0 + m_hi)
+    # 1 - u / L at its lowest (u highest, L lowest) and highest, with L - 1 = m / (L + 1)
+    u_hi, u_lo = dr.cos(u_angles[0]), dr.cos(u_angles[1])
+    one_minus_u_hi = 2.0 * dr.square(dr.sin(0.5 * u_angles[0]))
+    one_minus_u_lo = 2.0 * dr.square(dr.sin(0.5 * u_angles[1]))
+    gap_lo = dr.select(u_hi >= 0, (m_lo / (L_lo + 1.0) + one_minus_u_hi) / L_lo, 1.0 - u_hi / L_hi)
+    gap_hi = dr.select(u_lo >= 0, (m_hi / (L_hi + 1.0) + one_minus_u_lo) / L_hi, 1.0 - u_lo / L_lo)
+    hi = dr.exp(-sharpness_lo * dr.maximum(gap_lo, 0.0)) / (L_lo * L_lo * L_lo)
+    lo = dr.exp(-sharpness_hi * dr.minimum(gap_hi, 2.0)) / (L_hi * L_hi * L_hi)
+    return lo, hi
 
 
 #: SG lobes per NDF. GGX uses all of them: the second and third fit its long tail; Beckmann one.

@@ -266,6 +266,7 @@ class NodeLobes:
     sharpness_hi: np.ndarray  # (E, S)
     stretch: np.ndarray       # (E, S) the members' energy-weighted mean stretch s (``sg.WarpStretch``)
     stretch_lo: np.ndarray    # (E, S) smallest member stretch s (1 where none)
+    stretch_hi: np.ndarray    # (E, S) largest member stretch s (0 where none)
     cone: np.ndarray          # (E, S) half-angle of a cone about `axis` holding every member axis
 
 
@@ -297,8 +298,8 @@ def node_lobes(tree, amplitude, axis, sharpness, stretch, iso):
     channel); its axis and sharpness come from the energy-weighted mean resultant vector of
     the members' normalised lobes, so that a node whose members point apart gets a broader lobe.
     The ranges hold the members' lobes as the leaves evaluate them: stretched by stretch (N, S)
-    (``sg.WarpStretch``; bounded with the sharpness range and the smallest stretch,
-    ``sg.stretched_sg_max`` / ``sg.stretched_sg_min``), and isotropic with the amplitude times
+    (``sg.WarpStretch``; bounded with the sharpness and stretch ranges, ``sg.stretched_sg_max`` /
+    ``_min`` and ``sg.stretched_sg_range``), and isotropic with the amplitude times
     iso (N, S)."""
     N, E, S = tree.n_triangles, len(tree.area), amplitude.shape[1]
     present = amplitude.max(axis=2) > 0
@@ -310,7 +311,8 @@ def node_lobes(tree, amplitude, axis, sharpness, stretch, iso):
     out = NodeLobes(axis=np.zeros((E, S, 3)), sharpness=np.zeros((E, S)), amplitude=np.zeros((E, S, 3)),
                     amplitude_lo=np.zeros((E, S, 3)), amplitude_hi=np.zeros((E, S, 3)),
                     sharpness_lo=np.full((E, S), np.inf), sharpness_hi=np.zeros((E, S)),
-                    stretch=np.ones((E, S)), stretch_lo=np.ones((E, S)), cone=np.zeros((E, S)))
+                    stretch=np.ones((E, S)), stretch_lo=np.ones((E, S)), stretch_hi=np.zeros((E, S)),
+                    cone=np.zeros((E, S)))
     out.axis[:N] = axis
     out.sharpness[:N] = np.where(present, sharpness, 0.0)
     out.amplitude[:N] = np.where(present[:, :, None], amplitude, 0.0)
@@ -319,6 +321,7 @@ def node_lobes(tree, amplitude, axis, sharpness, stretch, iso):
     out.sharpness_lo[:N] = np.where(present, sharpness, np.inf)
     out.sharpness_hi[:N] = np.where(present, sharpness, 0.0)
     out.stretch[:N] = out.stretch_lo[:N] = np.where(present, stretch, 1.0)
+    out.stretch_hi[:N] = np.where(present, stretch, 0.0)
     stretch_sum = np.zeros((E, S))
     stretch_sum[:N] = weight[:N] * out.stretch[:N]
     for e, ch in tree.levels():
@@ -330,6 +333,7 @@ def node_lobes(tree, amplitude, axis, sharpness, stretch, iso):
         out.sharpness_lo[e] = out.sharpness_lo[ch].min(axis=1)
         out.sharpness_hi[e] = out.sharpness_hi[ch].max(axis=1)
         out.stretch_lo[e] = out.stretch_lo[ch].min(axis=1)
+        out.stretch_hi[e] = out.stretch_hi[ch].max(axis=1)
         stretch_sum[e] = stretch_sum[ch].sum(axis=1)
         out.stretch[e] = np.where(weight[e] > 0, stretch_sum[e] / np.maximum(weight[e], 1e-300), 1.0)
         length = np.linalg.norm(resultant[e], axis=2)

@@ -366,3 +366,75 @@ def test_fresnel_conductor_matches_mitsuba():
         ref = mi.fresnel_conductor(mi.Float(cos), mi.Complex2f(eta[c], k[c])).numpy()
         assert np.allclose(got[c], ref, atol=3e-6)
     assert np.allclose(sg.fresnel_complex(mi.Float(cos), mi.Float(0.0), mi.Float(1.0)).numpy(), 1.0)
+
+
+def _within(x, angle, rng):
+    """Unit vectors (k, 3) at angles up to `angle` (k,) from unit vectors x (k, 3), a third of
+    them at `angle` itself."""
+    k = len(x)
+    side = np.cross(x, rng.normal(size=(k, 3)))
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    a = angle * np.where(rng.uniform(size=k) < 1 / 3, 1.0, rng.uniform(size=k))
+    return np.cos(a)[:, None] * x + np.sin(a)[:, None] * side
+
+
+def _frame(axis, normal):
+    """WarpStretch's frame, written again in numpy: b = normalised normal x axis, t = b x axis."""
+    b = np.cross(normal, axis)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    return np.cross(b, axis), b
+
+
+def test_stretched_lobe_range_over_a_cone_holds_every_member_and_is_tight():
+    """sg.stretched_sg_range bounds the stretched lobes of every member a tree node stands for
+    (axis, normal within their cones, so the frame turned by up to sg.frame_turn; stretch and
+    sharpness within their ranges) over a cone of directions, checked by sampling members and
+    directions; with one member and a narrow cone it is close to the lobe's own value, where
+    the any-azimuth bound (stretched_sg_max) is not."""
+    rng = np.random.default_rng(11)
+    n = 600
+    unit = lambda v: v / np.linalg.norm(v, axis=1, keepdims=True)
+    p, normal = unit(rng.normal(size=(n, 3))), unit(rng.normal(size=(n, 3)))
+    a = unit(p + rng.uniform(0, 1.5, (n, 1)) * unit(rng.normal(size=(n, 3))))     # the cone's axis
+    beta = 10 ** rng.uniform(-3, -0.3, n)
+    lam_lo = 10 ** rng.uniform(-1, 3.5, n)
+    lam_hi = lam_lo * rng.choice([1.0, 1.5], n)
+    s_lo = rng.uniform(0.15, 1.0, n)
+    s_hi = np.minimum(1.0, s_lo * rng.choice([1.0, 1.3], n))
+    turn_p, turn_n = (rng.choice([0.0, 0.01, 0.1], n) for _ in range(2))
+    V = lambda x: mi.Vector3f(*(x[:, i] for i in range(3)))
+    F = mi.Float
+    stretch = sg.WarpStretch.of(V(p), V(normal), F(s_lo))
+    turn = sg.frame_turn(V(p), V(normal), F(turn_p), F(turn_n)).numpy()
+    lo, hi = (x.numpy() for x in sg.stretched_sg_range(F(lam_lo), F(lam_hi), F(s_lo), F(s_hi), stretch, V(p), V(a),
+                                                      F(beta), F(turn_p), F(turn)))
+    t0, b0 = _frame(p, normal)
+    members = 300
+    for _ in range(members // 30):
+        p_m, n_m = _within(p, turn_p, rng), _within(normal, turn_n, rng)
+        t_m, b_m = _frame(p_m, n_m)
+        frame_turn = np.maximum(np.arccos(np.clip((t_m * t0).sum(1), -1, 1)),
+                                np.arccos(np.clip((b_m * b0).sum(1), -1, 1)))
+        assert np.all(frame_turn <= turn + 1e-4)
+        s_m = rng.uniform(s_lo, s_hi)
+        lam_m = rng.uniform(lam_lo, lam_hi)
+        for _ in range(30):
+            w = _within(a, beta, rng)
+            pre = (w + (s_m - 1)[:, None] * (w * t_m).sum(1, keepdims=True) * t_m
+                   + (1 / s_m - 1)[:, None] * (w * b_m).sum(1, keepdims=True) * b_m)
+            length = np.linalg.norm(pre, axis=1)
+            value = np.exp(lam_m * ((pre * p_m).sum(1) / length - 1)) / length ** 3
+            assert np.all(value <= hi * 1.001 + 1e-30) and np.all(value >= lo * 0.999 - 1e-30)
+    # one member, a cone of 0.01 rad: the lobe at the cone's axis against both upper bounds
+    beta, s1, lam = np.full(n, 0.01), rng.uniform(0.15, 0.9, n), 10 ** rng.uniform(-1, 2.5, n)
+    lo, hi = sg.stretched_sg_range(F(lam), F(lam), F(s1), F(s1), sg.WarpStretch.of(V(p), V(normal), F(s1)), V(p),
+                                   V(a), F(beta))
+    pre = (a + (s1 - 1)[:, None] * (a * t0).sum(1, keepdims=True) * t0
+           + (1 / s1 - 1)[:, None] * (a * b0).sum(1, keepdims=True) * b0)
+    length = np.linalg.norm(pre, axis=1)
+    at_axis = np.exp(lam * ((pre * p).sum(1) / length - 1)) / length ** 3
+    any_azimuth = sg.stretched_sg_max(F(lam), F(s1), F(np.arccos(np.clip((a * p).sum(1), -1, 1)) - beta)).numpy()
+    seen = at_axis > 1e-3
+    assert seen.sum() > 100
+    assert np.median(hi.numpy()[seen] / at_axis[seen]) < 1.1 < np.median(any_azimuth[seen] / at_axis[seen])
+    assert np.median(at_axis[seen] / lo.numpy()[seen]) < 1.1

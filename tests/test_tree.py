@@ -149,7 +149,10 @@ def _columns(a):
 
 
 def test_error_bound_encloses_the_sum_over_the_node():
-    """lo <= sum of the exact values of the node's triangles <= hi (bounds ignore visibility)."""
+    """lo <= sum of the exact values of the node's triangles <= hi (bounds ignore visibility), and
+    the bound is tight enough for the cut to stop: its width is at the median about twice the
+    node's light (measured 2.08; 4.59 when the stretched lobes were bounded over every azimuth and
+    the solid angle by A / d_min^2, which made the cut about twice as long on the shipped scenes)."""
     sc = _ball_scene(16)
     integ = mi.load_dict({"type": "sgreflect", "direct": False, "receiver_visibility": "none"})
     integ.prepare(sc)
@@ -180,7 +183,7 @@ def test_error_bound_encloses_the_sum_over_the_node():
         return exact[t]
 
     rng = np.random.default_rng(0)
-    checked, inside = 0, 0
+    checked, inside, width = 0, 0, []
     for e in N + rng.permutation(data.stats["tree_nodes"]):
         m = members(int(e))
         if len(m) > 48:
@@ -191,11 +194,13 @@ def test_error_bound_encloses_the_sum_over_the_node():
         lit = truth > 1e-6
         checked += int(lit.sum())
         inside += int((lit & (lo <= truth * 1.01) & (truth <= hi * 1.01)).sum())
+        width += list(((hi - lo) / truth)[lit])
         assert np.all((lo <= est + 1e-7) & (est <= hi + 1e-7))
         if checked > 1500:
             break
     assert checked > 1500
     assert inside / checked > 0.99
+    assert np.median(width) < 3.0
 
 
 @pytest.fixture(scope="module")
