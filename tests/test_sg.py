@@ -402,20 +402,24 @@ def test_stretched_lobe_range_over_a_cone_holds_every_member_and_is_tight():
     s_lo = rng.uniform(0.15, 1.0, n)
     s_hi = np.minimum(1.0, s_lo * rng.choice([1.0, 1.3], n))
     turn_p, turn_n = (rng.choice([0.0, 0.01, 0.1], n) for _ in range(2))
+    # a node whose normal is its lobe's axis has no frame; its members (normals turned) have any
+    along = rng.uniform(size=n) < 0.1
+    normal[along], turn_n[along] = p[along], 0.05
     V = lambda x: mi.Vector3f(*(x[:, i] for i in range(3)))
     F = mi.Float
     stretch = sg.WarpStretch.of(V(p), V(normal), F(s_lo))
     turn = sg.frame_turn(V(p), V(normal), F(turn_p), F(turn_n)).numpy()
     lo, hi = (x.numpy() for x in sg.stretched_sg_range(F(lam_lo), F(lam_hi), F(s_lo), F(s_hi), stretch, V(p), V(a),
                                                       F(beta), F(turn_p), F(turn)))
-    t0, b0 = _frame(p, normal)
-    members = 300
-    for _ in range(members // 30):
+    with np.errstate(invalid="ignore"):
+        t0, b0 = _frame(p, normal)
+    assert np.all(turn[along] == np.float32(math.pi))
+    for _ in range(10):                 # ten draws of every node's members, thirty of directions each
         p_m, n_m = _within(p, turn_p, rng), _within(normal, turn_n, rng)
         t_m, b_m = _frame(p_m, n_m)
         frame_turn = np.maximum(np.arccos(np.clip((t_m * t0).sum(1), -1, 1)),
                                 np.arccos(np.clip((b_m * b0).sum(1), -1, 1)))
-        assert np.all(frame_turn <= turn + 1e-4)
+        assert not np.any(frame_turn > turn + 1e-4)        # (NaN where the node has no frame)
         s_m = rng.uniform(s_lo, s_hi)
         lam_m = rng.uniform(lam_lo, lam_hi)
         for _ in range(30):
@@ -426,6 +430,8 @@ def test_stretched_lobe_range_over_a_cone_holds_every_member_and_is_tight():
             value = np.exp(lam_m * ((pre * p_m).sum(1) / length - 1)) / length ** 3
             assert np.all(value <= hi * 1.001 + 1e-30) and np.all(value >= lo * 0.999 - 1e-30)
     # one member, a cone of 0.01 rad: the lobe at the cone's axis against both upper bounds
+    normal = unit(rng.normal(size=(n, 3)))
+    t0, b0 = _frame(p, normal)
     beta, s1, lam = np.full(n, 0.01), rng.uniform(0.15, 0.9, n), 10 ** rng.uniform(-1, 2.5, n)
     lo, hi = sg.stretched_sg_range(F(lam), F(lam), F(s1), F(s1), sg.WarpStretch.of(V(p), V(normal), F(s1)), V(p),
                                    V(a), F(beta))
