@@ -159,6 +159,7 @@ class _NodeView:
     normal_spread: mi.Float  # bound on how far the members' (shading) normals and directions
                              # toward the receiver deviate from those two
     normal_cone: mi.Float   # half-angle of the cone about the node's normal holding the members'
+                            # (shading) normals
 
     def outgoing(self, front, alpha, ggx):
         """Estimate, lower and upper bound of the reflectors' outgoing factor G1(n.r)/(n.r) toward
@@ -266,11 +267,8 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
     delta_x = sg.angle_between(V.a_b, rec.lobe_axis)
     k = rec.lobe_stretch.s
 
-    def stretched_range(lam):
-        lo, hi = sg.stretched_sg_range(lam, lam, k, k, rec.lobe_stretch, rec.lobe_axis, V.a_b, V.beta_b)
-        return (dr.maximum(lo, sg.stretched_sg_min(lam, k, delta_x + V.beta_b)),
-                dr.minimum(hi, sg.stretched_sg_max(lam, k, delta_x - V.beta_b)))
-    gx_stretched = [stretched_range(lam) for lam in rec.lobe_sharpness] if fx['diffuse_glossy'] else []
+    gx_stretched = [sg.stretched_sg_range(lam, lam, k, k, rec.lobe_stretch, rec.lobe_axis, V.a_b, V.beta_b)
+                    for lam in rec.lobe_sharpness] if fx['diffuse_glossy'] else []
     gx_iso = [(sg.sg_at_angle(lam, delta_x + V.beta_b), sg.sg_at_angle(lam, delta_x - V.beta_b))
               for lam in rec.lobe_sharpness] if fx['glossy_glossy'] else []
     x_iso_hi, x_iso_lo = dr.maximum(rec.lobe_iso, 1.0), dr.minimum(rec.lobe_iso, 1.0)
@@ -325,18 +323,17 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
             delta_r = sg.angle_between(V.a_b, axis)
             cone = g(mi.Float, 'cone')
             spread = V.beta_b + cone
-            stretch_lo, stretch_hi = g(mi.Float, 'stretch_lo'), dr.maximum(g(mi.Float, 'stretch_hi'), g(mi.Float, 'stretch_lo'))
+            stretch_lo = g(mi.Float, 'stretch_lo')
+            stretch_hi = dr.maximum(g(mi.Float, 'stretch_hi'), stretch_lo)      # 0 where no member has the lobe
             stretch = sg.WarpStretch.of(axis, normal, g(mi.Float, 'stretch'))
             # the merged lobe's shape factor toward the node's centre (over the part of the lobe
             # the node's mask holds) scales estimate and bound alike
             shape = shape_factor(b, s, on, axis, dr.select(front, normal, -normal), lam, alpha, ggx)
-            # the members' lobes over the direction cone: stretched (glossy -> diffuse) within
-            # both the any-azimuth bound and the one in the node's frame, which holds the
-            # members' frames turned by up to sg.frame_turn; isotropic (glossy -> glossy)
-            lo_c, hi_c = sg.stretched_sg_range(lam_lo, lam_hi, stretch_lo, stretch_hi, stretch, axis, V.a_b, V.beta_b,
-                                               cone, sg.frame_turn(axis, normal, cone, V.normal_cone))
-            gr_hi = dr.minimum(hi_c, sg.stretched_sg_max(lam_lo, stretch_lo, delta_r - spread))
-            gr_lo = dr.maximum(lo_c, sg.stretched_sg_min(lam_hi, stretch_lo, delta_r + spread))
+            # the members' lobes over the direction cone: stretched (glossy -> diffuse) in the
+            # node's frame, which holds the members' frames turned by up to sg.frame_turn;
+            # isotropic (glossy -> glossy)
+            gr_lo, gr_hi = sg.stretched_sg_range(lam_lo, lam_hi, stretch_lo, stretch_hi, stretch, axis, V.a_b,
+                                                 V.beta_b, cone, sg.frame_turn(axis, normal, cone, V.normal_cone))
             gi_lo, gi_hi = sg.sg_at_angle(lam_hi, delta_r + spread), sg.sg_at_angle(lam_lo, delta_r - spread)
             sums = [mi.Color3f(0.0), mi.Color3f(0.0), mi.Color3f(0.0)]
 

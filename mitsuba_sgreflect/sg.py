@@ -291,7 +291,8 @@ def stretched_sg_range(sharpness_lo, sharpness_hi, s_lo, s_hi, stretch, axis, co
 
     ``stretched_sg_max`` / ``_min`` bound the lobe at a range of angles from its axis in any
     azimuth, which a narrow cone across the stretch does not need: there the lobe is up to
-    (1/s)^3 apart between azimuths. Here, with w = u p + v t + z b and q = s^2, the lobe is
+    (1/s)^3 apart between azimuths. The range returned lies within both that bound and this
+    one: with w = u p + v t + z b and q = s^2, the lobe is
     exp(lambda (u / L - 1)) / L^3, L^2 = |M^-1 w|^2 = u^2 + q v^2 + z^2 / q = 1 + (q - 1) v^2 +
     (1/q - 1) z^2, and u, v^2, z^2 range over the cone as the angles between it and p, t, b do:
     both forms of L^2 - 1 are bounded by their terms' ranges (each convex in q), the tighter of
@@ -327,7 +328,8 @@ def stretched_sg_range(sharpness_lo, sharpness_hi, s_lo, s_hi, stretch, axis, co
     gap_hi = dr.select(u_lo >= 0, (m_hi / (L_hi + 1.0) + one_minus_u_lo) / L_hi, 1.0 - u_lo / L_lo)
     hi = dr.exp(-sharpness_lo * dr.maximum(gap_lo, 0.0)) / (L_lo * L_lo * L_lo)
     lo = dr.exp(-sharpness_hi * dr.minimum(gap_hi, 2.0)) / (L_hi * L_hi * L_hi)
-    return lo, hi
+    return (dr.maximum(lo, stretched_sg_min(sharpness_hi, s_lo, u_angles[1])),
+            dr.minimum(hi, stretched_sg_max(sharpness_lo, s_lo, u_angles[0])))
 
 
 #: SG lobes per NDF. GGX uses all of them: the second and third fit its long tail; Beckmann one.
