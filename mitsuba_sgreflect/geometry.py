@@ -219,6 +219,37 @@ def subdivide(tris, target_edge, budget):
     return Triangles(V, N, tris.curvature[src]), src, capped
 
 
+def cut_through_edges(tris, lone, t_next, t_prev):
+    """Cut each triangle in two along the segment between two of its edges.
+
+    The segment runs from the point at t_next (N,) along the edge from vertex `lone` (N,) to the
+    vertex after it (in winding order) to the point at t_prev along the edge from `lone` to the
+    vertex before it. The lone vertex's side stays a triangle, the other side, a quadrilateral,
+    becomes two, cut along its shorter diagonal; vertex normals are interpolated along the cut
+    edges and renormalised, the winding is kept. Returns (Triangles, three per input triangle,
+    piece-major; index of the input triangle each comes from).
+    """
+    n = len(tris)
+    roll = (lone[:, None] + np.arange(3)) % 3                       # (a, b, c) in winding order
+    Vr = np.take_along_axis(tris.vertices, roll[:, :, None], axis=1)
+    Nr = np.take_along_axis(tris.normals, roll[:, :, None], axis=1)
+    a, b, c = (Vr[:, k] for k in range(3))
+    na, nb, nc = (Nr[:, k] for k in range(3))
+    t_b, t_c = np.clip(t_next, 0.0, 1.0)[:, None], np.clip(t_prev, 0.0, 1.0)[:, None]
+    P, nP = a + t_b * (b - a), _normalize(na + t_b * (nb - na))
+    Q, nQ = a + t_c * (c - a), _normalize(na + t_c * (nc - na))
+    # the lone vertex's triangle a P Q, and the quadrilateral P b c Q cut along P-c or b-Q
+    short = (np.linalg.norm(P - c, axis=1) <= np.linalg.norm(b - Q, axis=1))[:, None, None]
+    V_out = np.concatenate([np.stack([a, P, Q], 1),
+                            np.where(short, np.stack([P, b, c], 1), np.stack([P, b, Q], 1)),
+                            np.where(short, np.stack([P, c, Q], 1), np.stack([b, c, Q], 1))])
+    N_out = np.concatenate([np.stack([na, nP, nQ], 1),
+                            np.where(short, np.stack([nP, nb, nc], 1), np.stack([nP, nb, nQ], 1)),
+                            np.where(short, np.stack([nP, nc, nQ], 1), np.stack([nb, nc, nQ], 1))])
+    src = np.tile(np.arange(n), 3)
+    return Triangles(V_out, N_out, tris.curvature[src]), src
+
+
 def _split4(V, N):
     """The four midpoint children of each triangle (vertices and normals), child-major."""
     mV = 0.5 * (V[:, [0, 1, 2]] + V[:, [1, 2, 0]])          # midpoints of edges 01, 12, 20

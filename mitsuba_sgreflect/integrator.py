@@ -30,7 +30,7 @@ PROPERTIES = {
     "effects": (str, "auto", None, ""),
     "area_samples": (int, 16, lambda v: v >= 1, "must be >= 1"),
     "edge_spp": (int, 64, lambda v: v >= 1, "must be >= 1"),
-    "max_triangles": (int, 10000, lambda v: v >= 1, "must be >= 1"),
+    "max_triangles": (int, 50000, lambda v: v >= 1, "must be >= 1"),
 }
 
 
@@ -164,9 +164,11 @@ def make_integrator_class():
              them are shaded and the others copy the one shaded in their cell. (Default: 64)
          * - max_triangles
            - |int|
-           - Cap on the reflector triangles after subdivision. Half of it goes to the subdivision
-             toward the lights, the rest to splitting the triangles that a point, spot or
-             directional light's shadow boundary crosses. (Default: 10000)
+           - Cap on the reflector triangles after subdivision: a tenth of it for the subdivision
+             toward the lights (and the first splits along shadow boundaries), half of it more
+             for the subdivision toward nearby glossy surfaces, the rest for splitting and cutting
+             the triangles along the sharp shadow boundaries of point, spot and directional
+             lights. (Default: 50000)
         """
 
         def __init__(self, props):

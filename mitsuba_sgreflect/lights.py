@@ -171,8 +171,26 @@ def shadow_crossed(scene, tris, points, area_samples=4, hard_only=False):
     it and others do not; with `hard_only`, the boundaries of point, spot and directional lights
     only (sharp, where an area light's penumbra spreads its edge). Shadow rays as in
     ``incident_light`` (lifted off curved facets)."""
-    N = len(tris)
-    crossed = np.zeros(N, bool)
+    crossed = np.zeros(len(tris), bool)
+    for E, vis in _sample_visibility(scene, tris, points, area_samples, hard_only):
+        crossed |= ((E > 0) & vis.any(axis=2) & ~vis.all(axis=2)).any(axis=1)
+    return crossed
+
+
+def hard_light_at_points(scene, tris, points):
+    """(N, S): the irradiance (mean over RGB) of the point, spot and directional lights at each
+    triangle's centroid, times whether each of `points` (N, S, 3) sees them, summed over the lights."""
+    light = np.zeros(points.shape[:2])
+    for E, vis in _sample_visibility(scene, tris, points, 1, True):
+        light += np.einsum('nk,nks->ns', E, vis)
+    return light
+
+
+def _sample_visibility(scene, tris, points, area_samples, hard_only):
+    """For each reflecting emitter (with `hard_only`, each point, spot and directional one): the
+    irradiance (mean over RGB) of its K samples at each triangle's centroid, (N, K), and whether
+    each of `points` (N, S, 3) sees each sample, (N, K, S) bool."""
+    N, S = points.shape[:2]
     for emitter in reflecting_emitters(scene):
         if hard_only and not is_delta(emitter):
             continue
@@ -182,10 +200,9 @@ def shadow_crossed(scene, tris, points, area_samples=4, hard_only=False):
         directional = mi.has_flag(emitter.flags(), mi.EmitterFlags.DeltaDirection)
         p, n, tgt = _shadow_rays(points, tris.face_normals, tris.bulge, _rows(ds.p, N * K), tris.centroids,
                                  K, directional)
-        vis = raytrace.unblocked(scene, p.reshape(-1, 3), n.reshape(-1, 3), tgt.reshape(-1, 3)).reshape(N * K, -1)
-        lit = _rows(spec, N * K).max(axis=1) > 0
-        crossed |= (lit & vis.any(axis=1) & ~vis.all(axis=1)).reshape(N, K).any(axis=1)
-    return crossed
+        vis = raytrace.unblocked(scene, p.reshape(-1, 3), n.reshape(-1, 3), tgt.reshape(-1, 3))
+        E = np.nan_to_num(_rows(spec, N * K).mean(axis=1), nan=0.0, posinf=0.0)
+        yield E.reshape(N, K), vis.reshape(N, K, S)
 
 
 def facing_any_light(scene, tris, twosided):

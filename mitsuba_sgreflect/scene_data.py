@@ -22,7 +22,7 @@ import mitsuba as mi
 
 from . import geometry, lights, materials, reflected_light, scene_order, tree as reflector_tree
 from .device_arrays import to_device
-from .visibility import ism, plan
+from .visibility import ism, plan, raytrace
 
 log = logging.getLogger("sgreflect")
 
@@ -32,15 +32,26 @@ EFFECTS = ("diffuse_diffuse", "diffuse_glossy", "glossy_diffuse", "glossy_glossy
 EXTENT_RATIO_DIFFUSE, EXTENT_RATIO_SHARP = 0.25, 0.05
 #: ... and as a fraction of the scene's bounding-box diagonal (receivers close to big triangles).
 EXTENT_RATIO_SCENE = 1.0 / 24.0
-#: ... but never below this fraction of the diagonal (triangles that touch a light).
+#: ... and as a fraction of the distance to the nearest surface in front of it that it exchanges
+#: glossy light with (a receiver close to a big triangle sees it too wide for the model's one
+#: direction per triangle), probed along NEAR_PROBES fixed directions within arccos(NEAR_PROBE_COS)
+#: of its normal (what lies at grazing angles, such as a ring's own concave face beside it,
+#: exchanges little light; probing out to 84 degrees split the ring's whole face).
+EXTENT_RATIO_NEAR, NEAR_PROBES, NEAR_PROBE_COS = 0.25, 16, 0.5
+#: ... but never below this fraction of the diagonal (triangles that touch a light or another surface).
 MIN_EXTENT_SCENE = 1.0 / 400.0
 #: A triangle that a shadow boundary crosses is split 1 -> 4 up to this many times (the model
 #: takes the light on a triangle as uniform over it); the boundary of a point, spot or
 #: directional light, sharp at every scale, up to SHADOW_SPLIT_LEVELS_HARD times.
 SHADOW_SPLIT_LEVELS, SHADOW_SPLIT_LEVELS_HARD = 3, 6
+#: A triangle that a hard boundary still crosses after that is cut along it, where the light
+#: changes along its edges: found at this many points per edge, then by bisections
+#: (``_cut_along_shadow_lines``).
+SHADOW_EDGE_SAMPLES, SHADOW_EDGE_BISECTIONS = 16, 6
 #: The subdivision toward the lights and the first shadow splits take at most this share of
-#: ``max_triangles``; the hard shadow boundaries' further splits may use the rest.
-LIGHT_SUBDIVISION_SHARE = 0.5
+#: ``max_triangles``, the subdivision toward nearby glossy surfaces at most NEAR_SUBDIVISION_SHARE
+#: more; the hard shadow boundaries' further splits and cuts may use the rest (``_subdivide``).
+LIGHT_SUBDIVISION_SHARE, NEAR_SUBDIVISION_SHARE = 0.1, 0.5
 #: Receiver-visibility shadow rays aim at a triangle's centroid and at these points toward each
 #: vertex (barycentric weight of the vertex).
 VIS_TOWARD_VERTEX = 0.6
@@ -61,7 +72,7 @@ class Settings:
     ism_resolution: int = 64
     area_samples: int = 16
     visibility_samples: int = 16
-    max_triangles: int = 10000
+    max_triangles: int = 50000
     effects: str = "auto"
     tree_threshold: int = 200
 
@@ -144,10 +155,7 @@ def prepare(scene, settings: Settings) -> SceneData:
     tri_mat, tri_group = np.concatenate(tri_mat), np.concatenate(tri_group)
     n_input = len(tris)
 
-    tris, src = _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warned)
-    if settings.light_visibility != 'none':
-        tris, split_src = _split_shadow_boundaries(scene, tris, settings, warned)
-        src = src[split_src]
+    tris, src = _subdivide(scene, tris, tri_mat, table, emitters, settings, warned)
     tri_mat, tri_group = tri_mat[src], tri_group[src]
 
     # 3. Light at the triangles and what they reflect.
@@ -331,6 +339,35 @@ def _light_distance(scene, centroids, emitters):
     return d
 
 
+def _nearest_glossy_partner(scene, tris, glossy, both_sides):
+    """(N,) distance from each triangle's centroid to the nearest surface it exchanges glossy
+    light with: any surface facing it where the triangle is `glossy` (N,), else a glossy one (a
+    diffuse triangle's light reaches a diffuse receiver through the exact polygon irradiance,
+    which holds for a triangle seen wide; in a glossy lobe it does not). Found along NEAR_PROBES
+    fixed directions spread over the cone of its face normal (and of the opposite one where
+    `both_sides`), out to arccos(NEAR_PROBE_COS) off the normal; inf where none is found (the
+    floor under a box meets the box's inside). The rays start lifted off curved facets
+    (Triangles.bulge), so that the analytic shape a facet stands for is not found in front of it."""
+    k = np.arange(NEAR_PROBES) + 0.5
+    z = NEAR_PROBE_COS + (1.0 - NEAR_PROBE_COS) * k / NEAR_PROBES
+    phi = k * np.pi * (3.0 - np.sqrt(5.0))                  # the golden angle
+    r = np.sqrt(1.0 - z * z)
+    local = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    frames = geometry.orthonormal_frames(tris.face_normals)                 # rows s, t, n
+    nearest = np.full(len(tris), np.inf)
+    for side in (1.0, -1.0):
+        rows = np.arange(len(tris)) if side > 0 else np.nonzero(both_sides)[0]
+        if len(rows) == 0:
+            continue
+        d = np.einsum('kl,nlj->nkj', local * [1.0, 1.0, side], frames[rows]).reshape(-1, 3)
+        n = np.repeat(side * tris.face_normals[rows], NEAR_PROBES, axis=0)
+        p = np.repeat(tris.centroids[rows], NEAR_PROBES, axis=0) + n * np.repeat(tris.bulge[rows], NEAR_PROBES)[:, None]
+        t, glossy_hit = raytrace.facing_hit(scene, p, n, d)
+        t = np.where(glossy_hit | np.repeat(glossy[rows], NEAR_PROBES), t, np.inf)
+        nearest[rows] = np.minimum(nearest[rows], t.reshape(len(rows), NEAR_PROBES).min(axis=1))
+    return nearest
+
+
 def _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warned):
     """Subdivide the lit triangles so that each is small against its distance to the light;
     returns the triangles and the index of the input triangle each comes from.
@@ -392,20 +429,123 @@ def _visibility_targets(tris, points, barycentrics, point_light):
     return out
 
 
-def _split_shadow_boundaries(scene, tris, settings, warned):
-    """Split the triangles that a light's shadow boundary crosses, so that the light on each piece
-    is (nearly) uniform: a triangle half in shadow would otherwise shine with half its light from
-    all of its area, also from the part in the light. First every boundary, SHADOW_SPLIT_LEVELS
-    times at most, within the lights' share of max_triangles; then the hard boundaries of point,
-    spot and directional lights (sharp at every scale) down to SHADOW_SPLIT_LEVELS_HARD in all,
-    within max_triangles. Returns the triangles and the index of the input triangle each comes
-    from."""
-    size = tris.max_edge
-    tris, src = _split_crossed(scene, tris, settings, warned, size / 2 ** SHADOW_SPLIT_LEVELS, False,
-                               _light_budget(settings))
-    more, more_src = _split_crossed(scene, tris, settings, warned, size[src] / 2 ** SHADOW_SPLIT_LEVELS_HARD,
-                                    True, settings.max_triangles)
-    return more, src[more_src]
+def _subdivide(scene, tris, tri_mat, table, emitters, settings, warned):
+    """The reflector triangles the model can take one light and one direction per triangle
+    over: the lit input triangles (`tri_mat`: material rows of `table`), subdivided in turn
+
+    1. toward the lights (``_subdivide_for_lights``), within LIGHT_SUBDIVISION_SHARE of
+       max_triangles, and split where any light's shadow boundary crosses them,
+       SHADOW_SPLIT_LEVELS times at most, within the same share: a triangle half in shadow would
+       otherwise shine with half its light from all of its area, also from the part in the light;
+    2. toward the surfaces they exchange glossy light with (``_nearest_glossy_partner``), within
+       NEAR_SUBDIVISION_SHARE more;
+    3. along the hard shadow boundaries of point, spot and directional lights (sharp at every
+       scale), down to SHADOW_SPLIT_LEVELS_HARD levels below step 1's size in all, within
+       max_triangles; what such a boundary still crosses is then cut along it
+       (``_cut_along_shadow_lines``), within max_triangles too.
+
+    Without light visibility there are no shadow boundaries to split along. Returns the
+    triangles and the index of the input triangle each comes from."""
+    tris, src = _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warned)
+    size, step1 = tris.max_edge, np.arange(len(tris))
+    shadows = settings.light_visibility != 'none'
+    if shadows:
+        tris, s = _split_crossed(scene, tris, settings, warned, size / 2 ** SHADOW_SPLIT_LEVELS, False,
+                                 _light_budget(settings))
+        step1 = step1[s]
+    tris, s = _subdivide_near_glossy_partners(scene, tris, tri_mat[src[step1]], table, settings, warned)
+    step1 = step1[s]
+    if shadows:
+        tris, s = _split_crossed(scene, tris, settings, warned, size[step1] / 2 ** SHADOW_SPLIT_LEVELS_HARD,
+                                 True, settings.max_triangles)
+        step1 = step1[s]
+        tris, s = _cut_along_shadow_lines(scene, tris, settings, warned)
+        step1 = step1[s]
+    return tris, src[step1]
+
+
+def _subdivide_near_glossy_partners(scene, tris, tri_mat, table, settings, warned):
+    """Subdivide the triangles (`tri_mat`: their material rows of `table`) until each is small
+    against the distance to the nearest surface it exchanges glossy light with (EXTENT_RATIO_NEAR;
+    ``_nearest_glossy_partner``), within NEAR_SUBDIVISION_SHARE of max_triangles more than
+    the lights' share; returns the triangles and the index of the input triangle each comes from."""
+    glossy = table['specular'][tri_mat].max(axis=1) > 0
+    twosided = table['twosided'][tri_mat] > 0
+    smallest = MIN_EXTENT_SCENE * _scene_diagonal(scene)
+
+    def target(cur, src):
+        near = _nearest_glossy_partner(scene, cur, glossy[src], twosided[src])
+        return np.maximum(EXTENT_RATIO_NEAR * near, smallest)
+
+    budget = int((LIGHT_SUBDIVISION_SHARE + NEAR_SUBDIVISION_SHARE) * settings.max_triangles)
+    out, src, capped = geometry.subdivide(tris, target, budget)
+    if capped:
+        _warn_once(warned, f"the subdivision toward nearby glossy surfaces stopped at {budget} triangles "
+                           f"(max_triangles={settings.max_triangles}; raise max_triangles)")
+    return out, src
+
+
+def _cut_along_shadow_lines(scene, tris, settings, warned):
+    """Cut each triangle that a hard shadow boundary still crosses along it: where the light
+    changes once along each of two of its edges (SHADOW_EDGE_SAMPLES points on each, the change
+    then found by SHADOW_EDGE_BISECTIONS bisections), the triangle is cut along the segment
+    between the two places; the boundary taken as straight across the triangle. The model gives
+    a triangle one radiance over all of it: a receiver that sees only its lit part (a ring's face
+    just above the floor at its foot, where the floor runs on under the ring in the dark) found
+    it as dark as its mean, half of it at the foot. A triangle the boundary crosses otherwise (a
+    shadow's corner, a curved edge) is left whole. Returns the triangles (a cut one as three) and
+    the index of the input triangle each comes from. Each cut adds two triangles; where
+    max_triangles leaves room for fewer, the largest crossed triangles are cut."""
+    crossed = lights.shadow_crossed(scene, tris, _visibility_points(tris, settings.visibility_samples), hard_only=True)
+    room = max((settings.max_triangles - len(tris)) // 2, 0)
+    if crossed.sum() > room:
+        _warn_once(warned, f"{int(crossed.sum()) - room} triangles that a hard shadow boundary crosses are not "
+                           f"cut along it (max_triangles={settings.max_triangles}; raise max_triangles)")
+        keep = np.nonzero(crossed)[0][np.argsort(-tris.areas[crossed])[:room]]
+        crossed = np.zeros(len(tris), bool)
+        crossed[keep] = True
+    index = np.nonzero(crossed)[0]
+    if len(index) == 0:
+        return tris, np.arange(len(tris))
+    part = tris.select(crossed)
+    V, c = part.vertices, part.centroids
+    start, end = V, np.roll(V, -1, axis=1)                          # edge k: vertex k -> k + 1
+
+    def lit_at(t):
+        """(n, 3) bool: the light at parameter t (n, 3) along each edge is above half its range
+        on the triangle (points pulled a hair toward the centroid, as _visibility_points)."""
+        p = start + t[..., None] * (end - start)
+        light = lights.hard_light_at_points(scene, part, 0.999 * p + 0.001 * c[:, None])
+        return light > 0.5 * (lo + hi)
+
+    t = np.linspace(0.0, 1.0, SHADOW_EDGE_SAMPLES)                  # the vertices included
+    p = start[:, :, None] + t[None, None, :, None] * (end - start)[:, :, None]
+    light = lights.hard_light_at_points(scene, part, (0.999 * p + 0.001 * c[:, None, None]).reshape(len(part), -1, 3))
+    lo, hi = light.min(axis=1, keepdims=True), light.max(axis=1, keepdims=True)
+    lit = (light > 0.5 * (lo + hi)).reshape(len(part), 3, SHADOW_EDGE_SAMPLES)
+    changes = (lit[:, :, 1:] != lit[:, :, :-1]).sum(axis=2)           # (n, 3)
+    # one change on each of two edges: the lone vertex is the one they share
+    ok = (np.sort(changes, axis=1) == [0, 1, 1]).all(axis=1)
+    first = np.argmax(lit[:, :, 1:] != lit[:, :, :-1], axis=2)        # the sample before the change
+    t_lo, t_hi = t[first], t[np.minimum(first + 1, SHADOW_EDGE_SAMPLES - 1)]
+    lit_lo = np.take_along_axis(lit, first[..., None], axis=2)[..., 0]
+    for _ in range(SHADOW_EDGE_BISECTIONS):
+        mid = 0.5 * (t_lo + t_hi)
+        same = lit_at(mid) == lit_lo
+        t_lo, t_hi = np.where(same, mid, t_lo), np.where(same, t_hi, mid)
+    cross = 0.5 * (t_lo + t_hi)                                      # along edge k from vertex k
+    rows = np.arange(len(part))
+    lone = np.argmin(changes, axis=1)                                # the uncrossed edge is lone+1 -> lone+2
+    lone = (lone + 2) % 3
+    # edge `lone` runs lone -> lone+1 (t from lone); edge lone-1 runs lone-1 -> lone (t from lone-1)
+    t_next = cross[rows, lone]
+    t_prev = 1.0 - cross[rows, (lone + 2) % 3]
+    pieces, piece_src = geometry.cut_through_edges(part.select(ok), lone[ok], t_next[ok], t_prev[ok])
+    index = index[ok]
+    whole = np.setdiff1d(np.arange(len(tris)), index)
+    out = geometry.Triangles(*(np.concatenate([getattr(tris, f)[whole], getattr(pieces, f)])
+                               for f in ('vertices', 'normals', 'curvature')))
+    return out, np.concatenate([whole, index[piece_src]])
 
 
 def _split_crossed(scene, tris, settings, warned, smallest, hard_only, budget):

@@ -116,6 +116,33 @@ def test_rough_metal_floor_seen_low_and_lit_at_grazing(alpha):
     assert abs(e_floor - 1) < 0.04 and l1_floor < 0.05
 
 
+@pytest.mark.parametrize("alpha", [0.3, 0.5])
+def test_receivers_at_a_glossy_floors_foot_get_the_path_tracers_light(monkeypatch, alpha):
+    """Along the line where the wall stands on the GGX floor, the wall's receivers see the floor's
+    triangles, and the floor's the wall's, up to 90 degrees wide, where one direction per triangle
+    for the smooth factors is far off. The triangles there are subdivided toward the nearby
+    glossy surface (scene_data._subdivide_near_glossy_partners). Measured in the band of pixels
+    within two rows of the foot (energy / rel L1 against the path tracer): alpha 0.3 0.946 / 0.054
+    without, 0.980 / 0.027 with; alpha 0.5 0.943 / 0.058 and 0.987 / 0.016."""
+    scene = _floor_before_wall(alpha)
+    ref = indirect_reference(scene, spp=4096, passes=2)
+    wall, floor = indirect_pass.shape_mask(scene, "wall"), indirect_pass.shape_mask(scene, "floor")
+    foot = np.zeros_like(wall)
+    for k in (1, 2):
+        foot[:-k] |= wall[:-k] & floor[k:]
+        foot[k:] |= floor[k:] & wall[:-k]
+    ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
+    monkeypatch.setattr(scene_data, "EXTENT_RATIO_NEAR", 1e9)
+    coarse = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
+    e, l1 = energy_ratio(ours[foot], ref[foot]), relative_l1(ours[foot], ref[foot])
+    l1_coarse = relative_l1(coarse[foot], ref[foot])
+    print(f"the foot's {foot.sum()} pixels: energy {e:.3f}, rel L1 {l1:.3f}; not subdivided toward the "
+          f"floor: energy {energy_ratio(coarse[foot], ref[foot]):.3f}, rel L1 {l1_coarse:.3f}")
+    assert foot.sum() > 40
+    assert abs(e - 1) < 0.03 and l1 < 0.04
+    assert l1 < 0.7 * l1_coarse
+
+
 def test_glossy_floor_lit_at_grazing_lights_the_wall_right():
     """A GGX 0.25 floor lit at 73 degrees before a diffuse wall: the wall's indirect light is the
     floor's glossy -> diffuse term alone. The warped lobe is symmetric about the mirror direction,
@@ -274,15 +301,22 @@ def test_light_visibility_raytrace_shadows_the_reflector():
     assert abs(shadowed.sum() - ref.sum()) < 0.05 * open_.sum()
 
 
-def _partly_lit_area(scene, data, light_position, points=64):
-    """Area of the reflector triangles in `data` on which some of `points` stratified points see the
-    point light and others do not (Mitsuba's own shadow rays, independent of sgreflect's)."""
+def _sees_the_light(scene, data, light_position, points):
+    """The reflector triangles' vertices in `data` (N, 3, 3) and whether each of `points`
+    stratified points on them sees the point light (N, points): Mitsuba's own shadow rays,
+    independent of sgreflect's."""
     V = np.stack([np.array(data.buffers[f'v{k}']).reshape(-1, 3) for k in range(3)], 1)
     P = np.einsum('sk,nkj->nsj', geometry.stratified_barycentrics(points), V).reshape(-1, 3)
     d = np.asarray(light_position) - P
     ray = mi.Ray3f(mi.Point3f(*(P + 1e-4 * d).T.astype(np.float32)), mi.Vector3f(*d.T.astype(np.float32)))
     ray.maxt = 0.999
-    lit = ~np.array(scene.ray_test(ray)).reshape(len(V), -1)
+    return V, ~np.array(scene.ray_test(ray)).reshape(len(V), -1)
+
+
+def _partly_lit_area(scene, data, light_position, points=64):
+    """Area of the reflector triangles in `data` on which some of `points` stratified points see the
+    point light and others do not."""
+    V, lit = _sees_the_light(scene, data, light_position, points)
     area = 0.5 * np.linalg.norm(np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0]), axis=1)
     return area[lit.any(axis=1) & ~lit.all(axis=1)].sum()
 
@@ -293,6 +327,9 @@ def test_triangles_that_a_shadow_crosses_are_split(monkeypatch):
     d = plane_and_panel(rough_conductor(0.2), res=8)
     scene = mi.load_dict(d)
     light = d["light"]["position"]
+    # the midpoint splits alone: no subdivision toward the panel, no cut along the edge
+    monkeypatch.setattr(scene_data, "EXTENT_RATIO_NEAR", 1e9)
+    monkeypatch.setattr(scene_data, "_cut_along_shadow_lines", _uncut)
     def partly_lit_area(levels, hard_levels):
         monkeypatch.setattr(scene_data, "SHADOW_SPLIT_LEVELS", levels)
         monkeypatch.setattr(scene_data, "SHADOW_SPLIT_LEVELS_HARD", hard_levels)
@@ -306,6 +343,40 @@ def test_triangles_that_a_shadow_crosses_are_split(monkeypatch):
     assert six < 0.7 * three
     none = scene_data.prepare(scene, scene_data.Settings(light_visibility="none"))
     assert none.stats["triangles"] < scene_data.prepare(scene, scene_data.Settings()).stats["triangles"]
+
+
+def _uncut(scene, tris, settings, warned):
+    """scene_data._cut_along_shadow_lines cutting nothing."""
+    return tris, np.arange(len(tris))
+
+
+def _misplaced_light(scene, data, light_position, points=256):
+    """The share of a point light's irradiance on the reflector triangles (times area) that the
+    model's one light per triangle puts into their shadowed parts or takes from their lit ones:
+    over the triangles, the mean of |v - mean v| for the visibility v at `points` ray-traced
+    points each, weighted by the unshadowed irradiance at the centroid, against its mean."""
+    V, lit = _sees_the_light(scene, data, light_position, points)
+    face = np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0])
+    to_light = np.asarray(light_position) - V.mean(axis=1)
+    E = np.abs(np.einsum('nj,nj->n', face, to_light)) / np.linalg.norm(to_light, axis=1) ** 3   # x 2 area
+    return (E * np.abs(lit - lit.mean(axis=1, keepdims=True)).mean(axis=1)).sum() / (E * lit.mean(axis=1)).sum()
+
+
+@pytest.mark.parametrize("levels", [0, 3])
+def test_triangles_a_hard_shadow_still_crosses_are_cut_along_it(monkeypatch, levels):
+    # After the splits (none, or 3 levels here), the triangles along a point light's shadow edge
+    # are still partly lit and the model gives each its mean light: the floor behind the panel,
+    # along the edges of the shadow it casts. Cut along the edge, fitted as a line, each side
+    # gets its own.
+    d = plane_and_panel(rough_conductor(0.2), res=8)
+    scene = mi.load_dict(d)
+    monkeypatch.setattr(scene_data, "SHADOW_SPLIT_LEVELS", min(levels, 3))
+    monkeypatch.setattr(scene_data, "SHADOW_SPLIT_LEVELS_HARD", levels)
+    cut = _misplaced_light(scene, scene_data.prepare(scene, scene_data.Settings()), d["light"]["position"])
+    monkeypatch.setattr(scene_data, "_cut_along_shadow_lines", _uncut)
+    uncut = _misplaced_light(scene, scene_data.prepare(scene, scene_data.Settings()), d["light"]["position"])
+    print(f"misplaced share of the light: {uncut:.5f} split {levels} times, {cut:.5f} split and cut")
+    assert cut < 0.3 * uncut
 
 
 def _floor_behind_a_wall():
