@@ -190,17 +190,17 @@ def _unit_cylinder():
 def subdivide(tris, target_edge, budget):
     """Split triangles 1 -> 4 at their edge midpoints until each longest edge <= its target.
 
-    target_edge(triangles, source) -> (N,) lengths in scene units (> 0), evaluated anew at every
-    level (source: index of each triangle's input triangle). At most `budget` triangles come out:
-    when a level would exceed it, the triangles furthest above their target are split first and
-    the subdivision stops there. Vertex normals are interpolated linearly and renormalised.
-    Returns (triangles, source index, whether the budget stopped the subdivision).
+    target_edge(triangles, source) -> (N,) lengths in scene units (> 0), a function of each
+    triangle alone (source: index of each triangle's input triangle), evaluated once per
+    triangle: for the input and then for the children of each level. At most `budget` triangles
+    come out: when a level would exceed it, the triangles furthest above their target are split
+    first and the subdivision stops there. Vertex normals are interpolated linearly and
+    renormalised. Returns (triangles, source index, whether the budget stopped the subdivision).
     """
     V, N, src = tris.vertices, tris.normals, np.arange(len(tris))
+    excess = tris.max_edge / target_edge(tris, src)
     capped = False
     while True:
-        cur = Triangles(V, N, tris.curvature[src])
-        excess = cur.max_edge / target_edge(cur, src)
         split = excess > 1
         room = (budget - len(V)) // 3
         if split.sum() > room:
@@ -211,11 +211,15 @@ def subdivide(tris, target_edge, budget):
         if not split.any():
             break
         V4, N4 = _split4(V[split], N[split])
+        src4 = np.tile(src[split], 4)
         V = np.concatenate([V[~split], V4])
         N = np.concatenate([N[~split], N4])
-        src = np.concatenate([src[~split], np.tile(src[split], 4)])
+        kept = excess[~split]
+        src = np.concatenate([src[~split], src4])
         if capped:
             break
+        children = Triangles(V4, N4, tris.curvature[src4])
+        excess = np.concatenate([kept, children.max_edge / target_edge(children, src4)])
     return Triangles(V, N, tris.curvature[src]), src, capped
 
 

@@ -398,9 +398,13 @@ def _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warne
 
 
 def _visibility_points(tris, count):
-    """(N, count, 3) stratified points on each triangle at which light visibility is tested,
-    pulled a hair toward the centroid so that a shadow ray never starts on an edge."""
-    points = np.einsum('sk,nkj->nsj', geometry.stratified_barycentrics(count), tris.vertices)
+    """(N, count, 3) stratified points on each triangle at which light visibility is tested."""
+    return _pulled_in(tris, np.einsum('sk,nkj->nsj', geometry.stratified_barycentrics(count), tris.vertices))
+
+
+def _pulled_in(tris, points):
+    """Points (N, S, 3) on each triangle pulled a hair toward its centroid, so that a shadow ray
+    from them never starts on an edge."""
     return 0.999 * points + 0.001 * tris.centroids[:, None, :]
 
 
@@ -508,21 +512,17 @@ def _cut_along_shadow_lines(scene, tris, settings, warned):
     if len(index) == 0:
         return tris, np.arange(len(tris))
     part = tris.select(crossed)
-    V, c = part.vertices, part.centroids
-    start, end = V, np.roll(V, -1, axis=1)                          # edge k: vertex k -> k + 1
+    start, end = part.vertices, np.roll(part.vertices, -1, axis=1)     # edge k: vertex k -> k + 1
 
-    def lit_at(t):
-        """(n, 3) bool: the light at parameter t (n, 3) along each edge is above half its range
-        on the triangle (points pulled a hair toward the centroid, as _visibility_points)."""
-        p = start + t[..., None] * (end - start)
-        light = lights.hard_light_at_points(scene, part, 0.999 * p + 0.001 * c[:, None])
-        return light > 0.5 * (lo + hi)
+    def light_along_edges(t):
+        """(n, 3, m): the light at parameters t (n, 3, m) along each edge."""
+        p = start[:, :, None] + t[..., None] * (end - start)[:, :, None]
+        return lights.hard_light_at_points(scene, part, _pulled_in(part, p.reshape(len(part), -1, 3))).reshape(t.shape)
 
     t = np.linspace(0.0, 1.0, SHADOW_EDGE_SAMPLES)                  # the vertices included
-    p = start[:, :, None] + t[None, None, :, None] * (end - start)[:, :, None]
-    light = lights.hard_light_at_points(scene, part, (0.999 * p + 0.001 * c[:, None, None]).reshape(len(part), -1, 3))
-    lo, hi = light.min(axis=1, keepdims=True), light.max(axis=1, keepdims=True)
-    lit = (light > 0.5 * (lo + hi)).reshape(len(part), 3, SHADOW_EDGE_SAMPLES)
+    light = light_along_edges(np.broadcast_to(t, (len(part), 3, SHADOW_EDGE_SAMPLES)))
+    half = 0.5 * (light.min(axis=(1, 2)) + light.max(axis=(1, 2)))[:, None, None]
+    lit = light > half
     changes = (lit[:, :, 1:] != lit[:, :, :-1]).sum(axis=2)           # (n, 3)
     # one change on each of two edges: the lone vertex is the one they share
     ok = (np.sort(changes, axis=1) == [0, 1, 1]).all(axis=1)
@@ -531,12 +531,11 @@ def _cut_along_shadow_lines(scene, tris, settings, warned):
     lit_lo = np.take_along_axis(lit, first[..., None], axis=2)[..., 0]
     for _ in range(SHADOW_EDGE_BISECTIONS):
         mid = 0.5 * (t_lo + t_hi)
-        same = lit_at(mid) == lit_lo
+        same = (light_along_edges(mid[..., None]) > half)[..., 0] == lit_lo
         t_lo, t_hi = np.where(same, mid, t_lo), np.where(same, t_hi, mid)
     cross = 0.5 * (t_lo + t_hi)                                      # along edge k from vertex k
     rows = np.arange(len(part))
-    lone = np.argmin(changes, axis=1)                                # the uncrossed edge is lone+1 -> lone+2
-    lone = (lone + 2) % 3
+    lone = (np.argmin(changes, axis=1) + 2) % 3                      # the vertex off the uncrossed edge
     # edge `lone` runs lone -> lone+1 (t from lone); edge lone-1 runs lone-1 -> lone (t from lone-1)
     t_next = cross[rows, lone]
     t_prev = 1.0 - cross[rows, (lone + 2) % 3]

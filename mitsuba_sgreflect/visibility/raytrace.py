@@ -23,10 +23,7 @@ def fraction(scene, si, targets, active):
 def unblocked(scene, points, normals, targets):
     """numpy (M,) bool: the segment from each point (M, 3; leaving its surface of normal `normals`
     on the side of the target) to each target (M, 3) is free."""
-    it = dr.zeros(mi.Interaction3f, len(points))
-    it.p = mi.Point3f(*np.asarray(points, np.float32).T)
-    it.n = mi.Normal3f(*np.asarray(normals, np.float32).T)
-    ray = it.spawn_ray_to(mi.Point3f(*np.asarray(targets, np.float32).T))
+    ray = _leaving(points, normals).spawn_ray_to(mi.Point3f(*np.asarray(targets, np.float32).T))
     return ~np.asarray(scene.ray_test(ray).numpy(), bool)
 
 
@@ -35,13 +32,19 @@ def facing_hit(scene, points, normals, directions):
     direction) along each unit direction (M, 3), the first surface: numpy (M,) its distance, inf
     where the ray leaves the scene or meets the back of a surface (its geometric normal along the
     ray), and (M,) bool whether its BSDF reflects glossily (glossy or delta lobes)."""
-    it = dr.zeros(mi.Interaction3f, len(points))
-    it.p = mi.Point3f(*np.asarray(points, np.float32).T)
-    it.n = mi.Normal3f(*np.asarray(normals, np.float32).T)
-    ray = it.spawn_ray(mi.Vector3f(*np.asarray(directions, np.float32).T))
+    ray = _leaving(points, normals).spawn_ray(mi.Vector3f(*np.asarray(directions, np.float32).T))
     si = scene.ray_intersect(ray)
     facing = si.is_valid() & (dr.dot(si.n, ray.d) < 0)
     flags = si.bsdf().flags()
     glossy = mi.has_flag(flags, mi.BSDFFlags.Glossy) | mi.has_flag(flags, mi.BSDFFlags.Delta)
     distance = np.where(np.asarray(facing.numpy(), bool), np.asarray(si.t.numpy(), np.float64), np.inf)
     return distance, np.asarray(glossy.numpy(), bool)
+
+
+def _leaving(points, normals):
+    """Interactions at numpy points (M, 3) on surfaces of normals (M, 3), for Mitsuba to spawn
+    rays from them that leave the surface without finding it again."""
+    it = dr.zeros(mi.Interaction3f, len(points))
+    it.p = mi.Point3f(*np.asarray(points, np.float32).T)
+    it.n = mi.Normal3f(*np.asarray(normals, np.float32).T)
+    return it
