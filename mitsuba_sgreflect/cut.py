@@ -79,8 +79,13 @@ HIDDEN_NODE_LEAVES = 32
 OMEGA_INSIDE = 1e30
 #: A receiver darker than this fraction of the scene's typical one-bounce radiance
 #: (``scene_data._radiance_scale``) is held to the absolute error of one that bright: its light
-#: is not worth a cut of max_cut elements (a band's dark floor spent it on 1e-9 of light).
-DARK_FRACTION = 1e-3
+#: is not worth a cut of max_cut elements (a band's dark floor spent it on 1e-9 of light). At
+#: 1e-3 the ring's floor in its shadow (the truth there 0, the receivers' own light a few 1e-6
+#: of the scale) still took up to 900 elements per receiver, two fifths of the ring's cut work;
+#: 0.03 cut the ring's whole by 22 % (the mean cut 272 -> 213 elements at the pixel centres)
+#: with every shipped scene's image as close to the path tracer as before (rel MSE equal to
+#: 3 digits); at 0.3 the Cornell box's rel MSE rose 1.3 %, at 1 by 26 % (README, "the cut").
+DARK_FRACTION = 0.03
 #: The cut is selected at once at this many nested thresholds (at most 15: a level is kept in 4
 #: bits): cut_error x the running estimate, then 2^k x the estimate for the 14 powers of two
 #: above cut_error, the same grid for every cut_error (``_levels_refined``); the image takes the

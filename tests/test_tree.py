@@ -265,6 +265,29 @@ def test_receivers_that_see_none_of_a_tree_stop_early(monkeypatch):
     assert relative_l1(img, brute) < min(3 * 0.01, 1.1 * relative_l1(runs[False][0], brute))
 
 
+def test_dark_receivers_are_held_to_an_absolute_error(ball, monkeypatch):
+    """A receiver darker than ``cut.DARK_FRACTION`` of the scene's typical one-bounce radiance
+    is held to the absolute error of one that bright: against a floor of 1e-3 its cut shrinks,
+    its light stays within a small fraction of that radiance of brute force's, and the image's
+    rel L1 against brute force stays where it was."""
+    sc, base, brute = ball
+    fraction, runs = cut.DARK_FRACTION, {}
+    for f in (fraction, 1e-3):
+        monkeypatch.setattr(cut, "DARK_FRACTION", f)
+        integ = mi.load_dict(base)
+        runs[f] = render(sc, integ, 1), integ.cut_size_image(sc), integ.data.radiance_scale
+    (img, sizes, scale), (img_low, sizes_low, _) = runs[fraction], runs[1e-3]
+    dark = (brute.mean(axis=2) < fraction * scale) & (sizes > 0)
+    off = np.abs(img - brute).mean(axis=2)[dark].max() / scale
+    print(f"{dark.sum()} dark receivers: cut {sizes[dark].mean():.1f} against {sizes_low[dark].mean():.1f}, "
+          f"largest error {off:.2e} of the typical radiance; rel L1 {relative_l1(img, brute):.5f} "
+          f"against {relative_l1(img_low, brute):.5f}")
+    assert dark.sum() >= 50
+    assert sizes[dark].mean() < 0.9 * sizes_low[dark].mean()       # measured 0.80
+    assert off < 3e-3                                              # measured 4.7e-4
+    assert relative_l1(img, brute) <= 1.05 * relative_l1(img_low, brute) + 1e-4
+
+
 @pytest.fixture(scope="module")
 def cornell():
     scene = compare.load_scene(Path(__file__).resolve().parent.parent / "scenes" / "cornell_glossy.xml",
