@@ -85,9 +85,9 @@ def main():
     args = ap.parse_args()
     mi.set_variant("llvm_ad_rgb")
     import mitsuba_sgreflect  # noqa: F401  (registers 'sgreflect')
-    from mitsuba_sgreflect import one_bounce, reflected_light, scene_data, sg
+    from mitsuba_sgreflect import compare, one_bounce, reflected_light, scene_data, sg
 
-    scene = mi.load_file(args.scene, resx=args.res, resy=args.res)
+    scene = compare.load_scene(args.scene, {'resx': args.res, 'resy': args.res})
     if not all(mi.has_flag(e.flags(), mi.EmitterFlags.Delta) for e in scene.emitters()):
         raise SystemExit("caustic_breakdown: every light must be a point, spot or directional light (the "
                          "quadrature takes one light direction per point)")

@@ -123,7 +123,8 @@ def main():
     args = ap.parse_args()
     mi.set_variant("llvm_ad_rgb")
     import mitsuba_sgreflect  # noqa: F401  (registers 'sgreflect')
-    scene = mi.load_file(args.scene, resx=args.res, resy=args.res)
+    from mitsuba_sgreflect import compare
+    scene = compare.load_scene(args.scene, {'resx': args.res, 'resy': args.res})
     props = dict(_property(text) for text in args.set)
     halves = [reference_by_term(scene, args.spp // 2, seed) for seed in (1, 2)]
     ref = 0.5 * (halves[0] + halves[1])

@@ -77,11 +77,16 @@ def flip(img, ref):
 # --- scenes and timed renders ----------------------------------------------------------------
 
 def load_scene(scene_path, params=None):
-    """``mi.load_file`` with XML substitutions ``params`` ({name: value}, e.g. {'resx': 64})."""
+    """``mi.load_file`` with XML substitutions ``params`` ({name: value}, e.g. {'resx': 64}), on
+    one thread: twice in two sessions of repeated loads Mitsuba 3.9's parallel loader failed with
+    "failed to instantiate bsdf plugin of type roughconductor: basic_string::_M_create", and
+    did not when run again (its loader's races under repeated loads: mitsuba3 issue #849, where
+    ``parallel=False`` is the maintainers' workaround). The shipped scenes load in well under a
+    second either way."""
     scene_path = Path(scene_path)
     if not scene_path.is_file():
         raise FileNotFoundError(f"scene file not found: {scene_path}")
-    return mi.load_file(str(scene_path), **{k: str(v) for k, v in (params or {}).items()})
+    return mi.load_file(str(scene_path), parallel=False, **{k: str(v) for k, v in (params or {}).items()})
 
 
 def film_size(scene):
