@@ -84,7 +84,9 @@ OMEGA_INSIDE = 1e30
 #: of the scale) still took up to 900 elements per receiver, two fifths of the ring's cut work;
 #: 0.03 cut the ring's whole by 22 % (the mean cut 272 -> 213 elements at the pixel centres)
 #: with every shipped scene's image as close to the path tracer as before (rel MSE equal to
-#: 3 digits); at 0.3 the Cornell box's rel MSE rose 1.3 %, at 1 by 26 % (README, "the cut").
+#: 3 digits); at 0.3 the Cornell box's rel MSE rose 1.3 %, at 1 by 26 % (README, "the cut's
+#: knobs"). Below it a receiver also takes small nodes whose shadow rays are all blocked as
+#: hidden (``_estimate_and_error``).
 DARK_FRACTION = 0.03
 #: The cut is selected at once at this many nested thresholds (at most 15: a level is kept in 4
 #: bits): cut_error x the running estimate, then 2^k x the estimate for the 14 powers of two
@@ -377,13 +379,16 @@ def _estimate_and_error(scene, si, data, rec, e, active, visibility, take_hidden
     holds for an unoccluded node), infinite where the bound is unbounded. A node whose shadow rays
     disagree is partly hidden, which the bound cannot see: its error is at least its unoccluded
     estimate, so that the cut refines it where the light it brings matters. Where `take_hidden`
-    (Bool: the receiver has found no light yet, its running estimate and so its threshold 0, and
-    ``cut_error`` > 0), a node of at most HIDDEN_NODE_LEAVES triangles whose shadow rays are all
-    blocked counts as hidden, as a triangle does whose rays all are: 0 with no error. Without
-    that, a receiver in the shadow of a reflector's own body refined every node it could see down
-    to its triangles to prove the 0 (the ring's far floor: about 440 elements per receiver).
-    Taken at any receiver, the rule lost light where a node is partly hidden: 2.4x brute force's
-    rel L1 on a ball beside a card."""
+    (Bool: the receiver's light so far, its direct light included, is below the dark floor,
+    DARK_FRACTION of the scene's typical one-bounce radiance, and ``cut_error`` > 0), a node of
+    at most HIDDEN_NODE_LEAVES triangles whose shadow rays are all blocked counts as hidden, as a
+    triangle does whose rays all are: 0 with no error. Without that, a receiver in the shadow of
+    a reflector's own body refined every node it could see down to its triangles to prove the 0
+    (the ring's far floor: about 440 elements per receiver). Taken at any receiver, the rule
+    lost light where a node is partly hidden: 2.4x brute force's rel L1 on a ball beside a card.
+    Taken only where the receiver had found no light at all (the estimate 0), it left the ring's
+    floor in its shadow refining after the first 4e-7 of light (cuts of 400+ elements there;
+    with the floor, the ring's mean cut 213 -> 193 elements, the image the same)."""
     def node(si, rec, e, active):       # a function of its own in the kernel (``kernel_function``)
         est, lo, hi, vis, unbounded = node_estimate(scene, si, data, rec, e, active, visibility)
         err = _mean(hi - lo)
@@ -490,8 +495,9 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
     power = _grid_power(cut_error)
 
     def nothing_yet(L_est):
-        """Where the running estimate is 0 (``_estimate_and_error``'s take_hidden)."""
-        return (cut_error > 0) & (_mean(L_est) <= 0)
+        """Where the receiver's light so far, its direct light included, is below the dark floor
+        (``_estimate_and_error``'s take_hidden)."""
+        return (cut_error > 0) & (_mean(L_est) + direct <= dark)
 
     def estimate(e, act, L_est):
         return _estimate_and_error(scene, si, data, rec, e, act, visibility, nothing_yet(L_est))

@@ -241,9 +241,10 @@ def test_tighter_knobs_never_make_the_image_worse(ball):
 
 def test_receivers_that_see_none_of_a_tree_stop_early(monkeypatch):
     """A black card stands between the ball and the floor's left part. A receiver that has found
-    no light yet (threshold 0) takes a small node whose shadow rays are all blocked as hidden
-    (``cut.HIDDEN_NODE_LEAVES``) instead of refining it down to its triangles: the cuts there
-    shrink, the image stays as close to brute force, and cut_error 0 still reproduces it."""
+    no light yet (below the dark floor, ``cut.DARK_FRACTION``) takes a small node whose shadow
+    rays are all blocked as hidden (``cut.HIDDEN_NODE_LEAVES``) instead of refining it down to
+    its triangles: the cuts there shrink, the image stays as close to brute force, and cut_error
+    0 still reproduces it."""
     s = plane_and_panel(rough_conductor(0.2, "ggx", "Au"), res=16)
     s["ball"] = BALL
     s["card"] = {"type": "rectangle", "bsdf": diffuse(0.0),
