@@ -284,8 +284,8 @@ def test_dark_receivers_are_held_to_an_absolute_error(ball, monkeypatch):
           f"largest error {off:.2e} of the typical radiance; rel L1 {relative_l1(img, brute):.5f} "
           f"against {relative_l1(img_low, brute):.5f}")
     assert dark.sum() >= 50
-    assert sizes[dark].mean() < 0.9 * sizes_low[dark].mean()       # measured 0.80
-    assert off < 3e-3                                              # measured 4.7e-4
+    assert sizes[dark].mean() < 0.9 * sizes_low[dark].mean()       # measured 0.72
+    assert off < 3e-3                                              # measured 1.7e-3
     assert relative_l1(img, brute) <= 1.05 * relative_l1(img_low, brute) + 1e-4
 
 
