@@ -93,6 +93,32 @@ CASES = {
                                                       "to_world": T().translate([0, 0, -0.6]).rotate([1, 0, 0], -90)
                                                       .scale([0.4, 0.4, 0.8])}),
 }
+
+def checker(c0, c1, cells):
+    """Mitsuba's checkerboard with `cells` x `cells` squares over the shape's uv square."""
+    return {"type": "checkerboard", "color0": rgb(c0), "color1": rgb(c1), "to_uv": T().scale([cells / 2, cells / 2, 1])}
+
+
+def instanced(res):
+    """A GGX 0.2 silver panel and a GGX 0.1 gold ball as a shapegroup, placed by an instance
+    that turns, shifts and mirrors them."""
+    d = floor_and(res, None)
+    del d["reflector"]
+    d["group"] = {"type": "shapegroup", "panel": panel(metal(0.2, "ggx")),
+                  "ball": {"type": "sphere", "bsdf": metal(0.1, "ggx", "Au"),
+                           "to_world": T().translate([0.5, 0.3, 0.2]).scale(0.25)}}
+    d["placed"] = {"type": "instance", "shapegroup": {"type": "ref", "id": "group"},
+                   "to_world": T().translate([0.1, 0.0, 0.05]).rotate([0, 1, 0], 20).scale([-1, 1, 1])}
+    return d
+
+
+CASES["checkered floor, checkered Beckmann 0.15 silver panel"] = lambda r: floor_and(r, panel(
+    dict(metal(0.15), specular_reflectance=checker([0.9, 0.5, 0.2], [0.2, 0.4, 0.9], 4))),
+    floor={"type": "diffuse", "reflectance": checker([0.8, 0.2, 0.1], [0.1, 0.2, 0.8], 4)})
+CASES["instance: a turned, mirrored panel and ball"] = instanced
+CASES["22-degree spot, its cone inside a floor triangle"] = lambda r: floor_and(r, panel(metal(0.2)), light={
+    "type": "spot", "cutoff_angle": 22, "beam_width": 20, "intensity": rgb(8.0),
+    "to_world": T().look_at(origin=[0.5, 2.0, 1.5], target=[0, 0.3, -0.5], up=[0, 1, 0])})
 GRAZING_ALPHAS = (0.1, 0.25, 0.5)
 
 

@@ -34,17 +34,23 @@ def register(variant=None):
         return
     if not (variant.startswith("llvm_") or variant.startswith("cuda_")):
         # A Python integrator runs once per sample in scalar variants: refuse rather than crawl.
-        mi.register_integrator("sgreflect", _scalar_refusal(variant))
+        mi.register_integrator("sgreflect", _refusal(
+            f"the scalar variant '{variant}': a Python integrator is called once per sample there"))
+        return
+    if not variant.endswith("_rgb"):
+        # The SG model carries RGB colours (materials, lights, lobes): no spectra, no mono, no
+        # polarisation.
+        mi.register_integrator("sgreflect", _refusal(
+            f"the variant '{variant}': its one-bounce model works in RGB colours only"))
         return
     from .integrator import make_integrator_class
     cls = make_integrator_class()
     mi.register_integrator("sgreflect", lambda props: cls(props))
 
 
-def _scalar_refusal(variant):
+def _refusal(why):
     def factory(props):
-        raise RuntimeError(f"sgreflect does not run in the scalar variant '{variant}': a Python "
-                           "integrator is called once per sample there. Use llvm_ad_rgb or cuda_ad_rgb.")
+        raise RuntimeError(f"sgreflect does not run in {why}. Use llvm_ad_rgb or cuda_ad_rgb.")
     return factory
 
 

@@ -65,7 +65,7 @@ import mitsuba as mi
 import numpy as np
 from tqdm import tqdm
 
-from . import compare, image_io
+from . import compare, image_io, scene_order
 from .integrator import PROPERTIES
 from .vpl_baseline import VPLBaseline
 
@@ -347,7 +347,7 @@ def _size_params(scene_path, resolution):
 
 def _has_glossy_caustics(scene):
     """Whether the scene has a glossy or mirror reflector and a diffuse receiver."""
-    flags = [s.bsdf().flags() for s in scene.shapes() if s.bsdf() is not None]
+    flags = [p.shape.bsdf().flags() for p in scene_order.shapes(scene) if p.shape.bsdf() is not None]
     shiny = mi.BSDFFlags.GlossyReflection | mi.BSDFFlags.DeltaReflection
     return any(f & shiny for f in flags) and any(mi.has_flag(f, mi.BSDFFlags.DiffuseReflection)
                                                  for f in flags)

@@ -83,8 +83,28 @@ def _normalize(v):
     return v / np.where(n > 0, n, 1.0)
 
 
-def shape_triangles(shape):
-    """World-space triangles of one Mitsuba shape; raises ValueError for shapes we cannot read."""
+def shape_triangles(shape, to_world=None):
+    """World-space triangles of one Mitsuba shape, placed by the (4, 4) transform `to_world` of
+    the instance that places it if any (``scene_order.Placed``); raises ValueError for shapes we
+    cannot read."""
+    tris = _shape_triangles(shape)
+    return tris if to_world is None else _transformed(tris, to_world)
+
+
+def _transformed(tris, M):
+    """Triangles moved by the affine transform M (4, 4): points by M, normals by its inverse
+    transpose (as Mitsuba moves an instance's normals); a mirroring M reverses the vertex order,
+    so that the face normal stays on the side of the moved normals. Curvature grows by at most
+    the inverse of M's smallest scale."""
+    A = M[:3, :3]
+    order = [0, 2, 1] if np.linalg.det(A) < 0 else [0, 1, 2]
+    V = (tris.vertices @ A.T + M[:3, 3])[:, order]
+    N = _normalize(tris.normals @ np.linalg.inv(A))[:, order]
+    smallest = np.linalg.svd(A, compute_uv=False).min()
+    return Triangles(V, N, tris.curvature / max(smallest, 1e-30))
+
+
+def _shape_triangles(shape):
     if shape.is_mesh():
         V = np.asarray(shape.vertex_positions_buffer().numpy(), np.float64).reshape(-1, 3)
         F = np.asarray(shape.faces_buffer().numpy(), np.int64).reshape(-1, 3)
@@ -126,7 +146,8 @@ def _oriented_like(shape, tri, N):
     # (o, d, maxt): Ray3f's three-argument form takes a time, not a maxt
     ray = mi.Ray3f(mi.Ray3f(mi.Point3f(vec(facets.centroids + h[:, None] * fn)), vec(-fn)),
                    to_device(mi.Float, 2.0 * h))
-    si = shape.ray_intersect(ray)
+    # (not shape.ray_intersect: a shapegroup's sphere fails there with an out-of-bounds gather)
+    si = shape.compute_surface_interaction(ray, shape.ray_intersect_preliminary(ray))
     m = np.asarray(si.n.numpy(), np.float64).reshape(3, -1).T
     hit = np.asarray(si.is_valid().numpy(), bool)
     turn = hit & (np.einsum('ij,ij->i', fn, m) < 0)
@@ -143,6 +164,12 @@ def _with_normals(tri, N, curvature):
         N = np.repeat(fn[:, None, :], 3, axis=1)
     else:
         N = _normalize(N)
+        # All three vertex normals behind the face (a mesh under a mirroring to_world: Mitsuba
+        # moves the vertices and the normals, not the winding) decide its front, as they decide
+        # it for Mitsuba's BSDFs, which work in the shading frame: the winding is reversed.
+        behind = (np.einsum('ikj,ij->ik', N, fn) < 0).all(axis=1) & np.isfinite(N).all(axis=(1, 2))
+        tri, N = np.where(behind[:, None, None], tri[:, ::-1], tri), np.where(behind[:, None, None], N[:, ::-1], N)
+        fn = np.where(behind[:, None], -fn, fn)
         # Vertex normals on the other side of the face (or zero) fall back to the face normal.
         bad = (np.einsum('ikj,ij->ik', N, fn) <= 0) | ~np.isfinite(N).all(axis=2)
         N = np.where(bad[..., None], fn[:, None, :], N)

@@ -54,6 +54,9 @@ BORROW_COS = 0.99
 #: the others there copy it. The rest of ``edge_spp`` only measures the surfaces' shares, which
 #: is what a silhouette pixel needs most (``_edge_samples``).
 SHADED_PER_AXIS = 4
+#: A textured receiver's colours at a pixel centre are averaged over the centre and this many
+#: sub-samples per axis of the pixel (``pixel_textures``).
+TEXTURE_PER_AXIS = 8
 
 #: Cut-point record entries (``cut.CutRecord``) held at once: 128 MiB on the device.
 RECORD_ENTRIES = 1 << 24
@@ -82,10 +85,13 @@ def _footprint(sensor, px, py, size, points):
     return np.linalg.norm((o1 - o) + t[:, None] * (d1 - d), axis=1)
 
 
-def _shade(shade_fn, sensor, px, py, size, cuts=None):
-    """Radiance (n, 3) of rays through film positions (px, py) in pixels."""
+def _shade(shade_fn, sensor, px, py, size, cuts=None, texture=None):
+    """Radiance (n, 3) of rays through film positions (px, py) in pixels; texture: None, or the
+    receivers' texture factors (n, 6) (``pixel_textures``)."""
     ray, weight = _rays(sensor, px, py, size)
-    L = shade_fn(ray, cuts) * weight
+    if texture is not None:
+        texture = tuple(mi.Color3f(*(to_device(mi.Float, texture[:, k]) for k in range(j, j + 3))) for j in (0, 3))
+    L = shade_fn(ray, cuts, texture) * weight
     dr.eval(L)
     return np.asarray(L.numpy(), np.float64).reshape(3, -1).T
 
@@ -97,6 +103,28 @@ def _surfaces(surface_fn, sensor, px, py, size):
     dr.eval(sid, n, p)
     return (np.asarray(sid.numpy()),
             *(np.asarray(v.numpy(), np.float64).reshape(3, -1).T for v in (n, p)))
+
+
+def pixel_textures(texture_fn, surface_fn, sensor, sid, n, p):
+    """(h w, 6): the texture factors (diffuse, specular; ``one_bounce.receiver_texture``) of each
+    pixel centre's receiver averaged over the centre and a TEXTURE_PER_AXIS^2 grid of sub-samples
+    over the pixel, those on the centre's piece of surface (``cut_points.same_surface``): the
+    box-filtered colour of a pixel shaded once at its centre (a checker's edge across it).
+    texture_fn(ray) -> (Color3f, Color3f); sid, n, p: the centres' first hits (h w,), (h w, 3)."""
+    w, h = (int(v) for v in sensor.film().crop_size())
+    y, x = (a.ravel() for a in np.mgrid[0:h, 0:w])
+    g = (np.arange(TEXTURE_PER_AXIS) + 0.5) / TEXTURE_PER_AXIS
+    oy, ox = (np.concatenate([[0.5], a.ravel()]) for a in np.meshgrid(g, g, indexing='ij'))
+    total, weight = np.zeros((h * w, 6)), np.zeros(h * w)
+    for dx, dy in zip(ox, oy):
+        ray, _ = _rays(sensor, x + dx, y + dy, (w, h))
+        d, s = texture_fn(ray)
+        factors = np.concatenate([np.asarray(c.numpy(), np.float64).reshape(3, -1).T for c in (d, s)], axis=1)
+        s_sid, s_n, s_p = _surfaces(surface_fn, sensor, x + dx, y + dy, (w, h))
+        on = cut_points.same_surface(s_sid, s_n, s_p, sid, n, p, CREASE_COS) | ((dx == 0.5) & (dy == 0.5))
+        total[on] += factors[on]
+        weight += on
+    return total / np.maximum(weight, 1.0)[:, None]
 
 
 def pixel_centres(value_fn, sensor):
@@ -130,22 +158,28 @@ def edge_pixels(shape, normal):
     return edge
 
 
-def render(shade_fn, surface_fn, sensor, edge_spp, shared=None):
+def render(shade_fn, surface_fn, sensor, edge_spp, shared=None, texture_fn=None):
     """The indirect image (h, w, 3) as numpy float32; non-finite pixels are reported and set to 0.
 
-    shade_fn(ray, cuts) -> Color3f radiance for a wavefront of rays, cuts being None (each ray
-    selects its own cut), a ``cut.CutRecord`` or a ``cut.SharedCuts`` (see ``one_bounce.indirect``);
+    shade_fn(ray, cuts, texture) -> Color3f radiance for a wavefront of rays, cuts being None
+    (each ray selects its own cut), a ``cut.CutRecord`` or a ``cut.SharedCuts`` (see
+    ``one_bounce.indirect``), texture None (the receivers' colours at their points) or the
+    factors on them (``one_bounce.receiver``);
     surface_fn(ray) -> (UInt32 shape id, Vector3f normal, Point3f position) of the first hits
     (0xFFFFFFFF, zeros where a ray hits nothing). shared: None, or a ``SharedCutPass`` that
     selects cuts only at cut points and merges them at the pixels between (``cut_points``).
+    texture_fn: None (no textured receiver), or texture_fn(ray) -> the factors on the colours of
+    the rays' first hits (``one_bounce.receiver_texture``): the pixel centres are then shaded
+    with them averaged over each pixel (``pixel_textures``).
     """
     w, h = (int(v) for v in sensor.film().crop_size())
     y, x = (a.ravel() for a in np.mgrid[0:h, 0:w])
     sid, n, p = _surfaces(surface_fn, sensor, x + 0.5, y + 0.5, (w, h))
+    tex = None if texture_fn is None else pixel_textures(texture_fn, surface_fn, sensor, sid, n, p)
     if shared is None or min(w, h) < 2:       # a grid needs two cut points per axis
-        L = _shade(shade_fn, sensor, x + 0.5, y + 0.5, (w, h))
+        L = _shade(shade_fn, sensor, x + 0.5, y + 0.5, (w, h), texture=tex)
     else:
-        L = shared.render(shade_fn, sensor, sid, n, p)
+        L = shared.render(shade_fn, sensor, sid, n, p, tex)
     centres = (L.reshape(h, w, 3), sid.reshape(h, w), n.reshape(h, w, 3), p.reshape(h, w, 3))
     img = centres[0].copy()
     k = int(round(np.sqrt(max(edge_spp, 1))))
@@ -300,9 +334,11 @@ class SharedCutPass:
     cap: int
     leaf_first: np.ndarray
 
-    def render(self, shade_fn, sensor, sid, n, p):
+    def render(self, shade_fn, sensor, sid, n, p, texture=None):
         """Light (h w, 3) at the pixel centres, row by row, whose first hits have shape ids sid
-        (h w,), normals n and positions p (h w, 3)."""
+        (h w,), normals n and positions p (h w, 3); texture: None or their receivers' texture
+        factors (h w, 6) (``pixel_textures``)."""
+        rows = lambda i: None if texture is None else texture[i]
         w, h = (int(v) for v in sensor.film().crop_size())
         size = (w, h)
         grid = cut_points.Grid.over(w, h, self.spacing)
@@ -312,7 +348,7 @@ class SharedCutPass:
         # The cut points select their cuts and keep them.
         gx, gy = grid.points()
         g = gy * w + gx
-        img[g], ids, counts = self._select(shade_fn, sensor, gx + 0.5, gy + 0.5, size)
+        img[g], ids, counts = self._select(shade_fn, sensor, gx + 0.5, gy + 0.5, size, rows(g))
 
         # The other pixels: merged corner cuts where the three corners agree, else their own.
         rest = np.nonzero(~grid.is_point(w, h).ravel())[0]
@@ -320,10 +356,10 @@ class SharedCutPass:
         share = cut_points.usable(corners, sid[rest], n[rest], p[rest], sid[g], n[g], p[g], CREASE_COS)
         share &= (counts[corners] > 0).all(axis=1)      # a corner facing away from the camera has no cut
         q = rest[share]
-        img[q] = self._merge(shade_fn, sensor, x[q] + 0.5, y[q] + 0.5, size, ids, counts, corners[share])
+        img[q] = self._merge(shade_fn, sensor, x[q] + 0.5, y[q] + 0.5, size, ids, counts, corners[share], rows(q))
         own = rest[~share]
         if len(own):
-            img[own] = _shade(shade_fn, sensor, x[own] + 0.5, y[own] + 0.5, size)
+            img[own] = _shade(shade_fn, sensor, x[own] + 0.5, y[own] + 0.5, size, texture=rows(own))
         return img
 
     def shade_lone(self, shade_fn, sensor, px, py, size, group, sid, n, p):
@@ -357,8 +393,9 @@ class SharedCutPass:
             light[own] = _shade(shade_fn, sensor, px[own], py[own], size)
         return light
 
-    def _select(self, shade_fn, sensor, px, py, size):
-        """Light (n, 3) at film positions (px, py), each receiver selecting its own cut and
+    def _select(self, shade_fn, sensor, px, py, size, texture=None):
+        """Light (n, 3) at film positions (px, py) (receivers' texture factors `texture`, see
+        ``_shade``), each receiver selecting its own cut and
         keeping it, RECORD_ENTRIES record entries at a time, and the cuts: ids (n, width),
         sorted by leaf position (``cut_points.sort_by_leaf``), and counts (n,) (0: the cut
         visited more than cap elements and is lost, or there is no receiver)."""
@@ -367,7 +404,7 @@ class SharedCutPass:
         for k in range(0, len(px), chunk):
             c = slice(k, k + chunk)
             record = cut.CutRecord.empty(len(px[c]), self.cap)
-            light[c] = _shade(shade_fn, sensor, px[c], py[c], size, record)
+            light[c] = _shade(shade_fn, sensor, px[c], py[c], size, record, None if texture is None else texture[c])
             parts.append(record.selected())
         if not parts:
             return light, np.zeros((0, 1), np.uint32), np.zeros(0, np.int64)
@@ -381,9 +418,10 @@ class SharedCutPass:
         return light, cut_points.sort_by_leaf(ids, counts, self.leaf_first), counts
 
     @staticmethod
-    def _merge(shade_fn, sensor, px, py, size, ids, counts, rows):
-        """Light (n, 3) at film positions (px, py), each receiver evaluating the finest common
-        refinement of the three cuts rows (n, 3) of ``_select``'s ids and counts."""
+    def _merge(shade_fn, sensor, px, py, size, ids, counts, rows, texture=None):
+        """Light (n, 3) at film positions (px, py) (texture: see ``_shade``), each receiver
+        evaluating the finest common refinement of the three cuts rows (n, 3) of ``_select``'s
+        ids and counts."""
         light = np.zeros((len(px), 3))
         if len(px):
             # lanes in order of their largest cut: the merge loop runs as long as the longest lane
@@ -392,5 +430,6 @@ class SharedCutPass:
             mine = rows[order]
             shared = cut.SharedCuts(to_device(mi.UInt32, ids, np.uint32), to_device(mi.UInt32, counts, np.uint32),
                                     ids.shape[1], [to_device(mi.UInt32, mine[:, k], np.uint32) for k in range(3)])
-            light[order] = _shade(shade_fn, sensor, px[order], py[order], size, shared)
+            light[order] = _shade(shade_fn, sensor, px[order], py[order], size, shared,
+                                  None if texture is None else texture[order])
         return light

@@ -164,7 +164,8 @@ def make_integrator_class():
              them are shaded and the others copy the one shaded in their cell. (Default: 64)
          * - max_triangles
            - |int|
-           - Cap on the reflector triangles after subdivision: a tenth of it for the subdivision
+           - Cap on the reflector triangles that subdivision adds to the lit input triangles (a
+             dense mesh's own triangles do not count against it): a tenth of it for the subdivision
              toward the lights (and the first splits along shadow boundaries), half of it more
              for the subdivision toward nearby glossy surfaces, the rest for splitting and cutting
              the triangles along the sharp shadow boundaries of point, spot and directional
@@ -230,9 +231,11 @@ def make_integrator_class():
                     self._indirect_in_sample = True
             if single:
                 return img
-            ind = indirect_pass.render(lambda ray, cuts: self._shade_indirect(scene, ray, cuts=cuts)[0],
-                                       lambda ray: self._surface(scene, ray), sensor, self.opts["edge_spp"],
-                                       self._shared_cut_pass())
+            texture_fn = (lambda ray: self._texture(scene, ray)) if self.data.textured_receivers else None
+            ind = indirect_pass.render(
+                lambda ray, cuts, texture: self._shade_indirect(scene, ray, cuts=cuts, texture=texture)[0],
+                lambda ray: self._surface(scene, ray), sensor, self.opts["edge_spp"], self._shared_cut_pass(),
+                texture_fn)
             if img is None:
                 return mi.TensorXf(ind)
             channels = img.shape[2]
@@ -255,13 +258,19 @@ def make_integrator_class():
             return (dr.select(valid, dr.reinterpret_array(mi.UInt32, si.shape), 0xFFFFFFFF),
                     dr.select(valid, si.n, 0.0), dr.select(valid, si.p, 0.0))
 
-        def _shade_indirect(self, scene, ray, active=True, cuts=None):
+        def _texture(self, scene, ray):
+            """The factors (Color3f, Color3f) on the colours of each ray's first hit where its
+            reflectance is a texture (``one_bounce.receiver_texture``)."""
+            si = scene.ray_intersect(ray)
+            return one_bounce.receiver_texture(si, self.data.buffers, si.is_valid())
+
+        def _shade_indirect(self, scene, ray, active=True, cuts=None, texture=None):
             """Indirect radiance, shape id, normal, validity of the first hit of each ray, and the
             number of reflector elements (tree nodes and triangles) its cut evaluated. cuts: see
-            ``one_bounce.indirect``."""
+            ``one_bounce.indirect``; texture: see ``one_bounce.receiver``."""
             si = scene.ray_intersect(ray, active)
             valid = mi.Bool(active) & si.is_valid()
-            rec, on = one_bounce.receiver(si, self.data.buffers, valid)
+            rec, on = one_bounce.receiver(si, self.data.buffers, valid, self.data.textured_receivers, texture)
             L, size = one_bounce.indirect(scene, si, self.data, rec, on, self.opts["pieces"],
                                           self.data.receiver_visibility, self._cut_error, self._max_cut, cuts,
                                           with_direct=self.opts["direct"])

@@ -205,10 +205,12 @@ def _sample_visibility(scene, tris, points, area_samples, hard_only):
         yield E.reshape(N, K), vis.reshape(N, K, S)
 
 
-def facing_any_light(scene, tris, twosided):
+def facing_any_light(scene, tris, twosided, delta_facing=False):
     """Triangles that some reflecting light reaches on a side that reflects (no shadow test).
 
     Tested at the centroid and at three points near the vertices, with 4 samples per area light.
+    With `delta_facing`, a point that faces a delta light counts though the light gives it
+    nothing (a spot's cone or a projector's frustum can fall between the four points).
     """
     pts = np.concatenate([tris.centroids[:, None, :], 0.9 * tris.vertices + 0.1 * tris.centroids[:, None, :]], axis=1)
     n = tris.face_normals
@@ -220,7 +222,8 @@ def facing_any_light(scene, tris, twosided):
         ds, spec = sample_emitter(emitter, P, M, uv)
         E = _rows(spec, len(P) * K).max(axis=1)
         cos = np.einsum('ij,ij->i', _rows(ds.d, len(P) * K), np.repeat(M, K, axis=0))
-        ok = (E > 0) & ((cos > 0) | np.repeat(np.repeat(twosided, 4), K))
+        reached = (E > 0) | (delta_facing and is_delta(emitter))
+        ok = reached & ((cos > 0) | np.repeat(np.repeat(twosided, 4), K))
         lit |= ok.reshape(len(P), K).any(axis=1)
     return lit.reshape(len(tris), 4).any(axis=1)
 

@@ -15,6 +15,13 @@ The integrator replaces D_alpha by the sum of SGs of ``sg.ndf_lobes(alpha, ggx)`
 ``material_from_bsdf`` never raises: anything it cannot represent exactly is approximated, and the
 approximation is described in ``SGMaterial.approximation`` ('' when the mapping is the method's
 standard one).
+
+Textures: the material holds the uv means of its BSDF's parameters. Where its diffuse reflectance
+(Mitsuba's ``eval_diffuse_reflectance``) or its ``specular_reflectance`` is a texture that varies,
+``texture_scale`` gives per surface point the texture's value over that mean, by which the kernel
+scales ``diffuse`` and ``specular`` at each receiver and the pre-render step at each reflector
+triangle (averaged over points of it). Other textured parameters (roughness, IOR, a principled
+base colour's tint of the specular lobe) stay at their means, with a note.
 """
 import re
 from dataclasses import dataclass
@@ -44,13 +51,15 @@ class SGMaterial:
     diffuse_eta: float       # > 0: T(c) = 1 - F_dielectric(c, diffuse_eta) (plastics); 0: T = 1
     twosided: bool
     approximation: str       # '' when the fit is the method's standard one, otherwise a one-line note
+    diffuse_texture: np.ndarray   # (3,) 1 / uv mean of a varying diffuse reflectance, else 0
+    specular_texture: np.ndarray  # (3,) 1 / uv mean of a varying specular_reflectance, else 0
 
 
 def _material(diffuse=0.0, specular=0.0, alpha=SMOOTH_ALPHA, distribution="beckmann", eta=1.5, k=0.0,
               diffuse_eta=0.0, twosided=False):
     vec = lambda x: np.broadcast_to(np.asarray(x, dtype=np.float64), (3,)).copy()
     return SGMaterial(vec(diffuse), vec(specular), float(max(alpha, MIN_ALPHA)), distribution,
-                      vec(eta), vec(k), float(diffuse_eta), bool(twosided), "")
+                      vec(eta), vec(k), float(diffuse_eta), bool(twosided), "", np.zeros(3), np.zeros(3))
 
 
 def _local_si(n):
@@ -66,6 +75,15 @@ def _uv_grid(n=TEXTURE_GRID):
     return uu.ravel(), vv.ravel()
 
 
+def _uv_grid_si():
+    """SurfaceInteraction at the uv grid's cell centres, seen from straight above."""
+    u, v = _uv_grid()
+    si = _local_si(len(u))
+    si.uv = mi.Point2f(u, v)
+    si.wi = mi.Vector3f(0, 0, 1)
+    return si
+
+
 def _texture_mean(bsdf, name, default, notes, channels=3):
     """Mean of the texture attribute ``name`` over uv (or ``default`` if there is none).
 
@@ -74,10 +92,7 @@ def _texture_mean(bsdf, name, default, notes, channels=3):
     try:
         if not dr.all(bsdf.has_attribute(name)):
             return np.broadcast_to(np.asarray(default, dtype=np.float64), (channels,)).copy()
-        u, v = _uv_grid()
-        si = _local_si(len(u))
-        si.uv = mi.Point2f(u, v)
-        si.wi = mi.Vector3f(0, 0, 1)
+        si = _uv_grid_si()
         if channels == 1:
             vals = np.asarray(bsdf.eval_attribute_1(name, si).numpy(), dtype=np.float64)[None, :]
         else:
@@ -87,6 +102,43 @@ def _texture_mean(bsdf, name, default, notes, channels=3):
     if np.ptp(vals, axis=1).max() > 1e-6:
         notes.append(f"textured {name} replaced by its mean")
     return vals.mean(axis=1)
+
+
+def _texture_inverse_mean(evaluate):
+    """(3,) 1 / the uv mean of the colour texture ``evaluate(si)`` where it varies over uv (0 in
+    channels whose mean is 0), or zeros where it is uniform or cannot be evaluated."""
+    try:
+        vals = np.asarray(mi.Color3f(evaluate(_uv_grid_si())).numpy(), dtype=np.float64)
+    except Exception:
+        return np.zeros(3)
+    mean = vals.mean(axis=1)
+    if not np.isfinite(vals).all() or np.ptp(vals, axis=1).max() <= 1e-6 * max(mean.max(), 1e-30):
+        return np.zeros(3)
+    return np.where(mean > 0, 1.0 / np.maximum(mean, 1e-30), 0.0)
+
+
+def _add_textures(mat, bsdf, notes):
+    """Find the varying diffuse and specular reflectance textures of ``bsdf`` (the outer BSDF,
+    the one the kernel's ``si.bsdf()`` calls) and drop the notes that replaced them by means."""
+    if mat.diffuse.max() > 0:
+        mat.diffuse_texture = _texture_inverse_mean(lambda si: bsdf.eval_diffuse_reflectance(si))
+    if mat.specular.max() > 0 and bool(dr.all(bsdf.has_attribute("specular_reflectance"))):
+        mat.specular_texture = _texture_inverse_mean(lambda si: bsdf.eval_attribute("specular_reflectance", si))
+    handled = ((["reflectance", "diffuse_reflectance", "base_color"] if mat.diffuse_texture.any() else [])
+               + (["specular_reflectance"] if mat.specular_texture.any() else []))
+    notes[:] = [n for n in notes if n not in {f"textured {name} replaced by its mean" for name in handled}]
+
+
+def texture_scale(si, diffuse_texture, specular_texture, active):
+    """Per-lane factors (Color3f) on the SG material's diffuse and specular colours at the surface
+    point si: the BSDF's texture value there times the material's ``diffuse_texture`` /
+    ``specular_texture`` (1 / its uv mean; 1 where those are 0, the parameter not textured)."""
+    bsdf = si.bsdf()
+    on_d = active & dr.any(diffuse_texture > 0)
+    on_s = active & dr.any(specular_texture > 0)
+    d = mi.Color3f(bsdf.eval_diffuse_reflectance(si, on_d)) * diffuse_texture
+    s = mi.Color3f(bsdf.eval_attribute("specular_reflectance", si, on_s)) * specular_texture
+    return dr.select(on_d, d, 1.0), dr.select(on_s, s, 1.0)
 
 
 def _param(params, key, default):
@@ -223,6 +275,8 @@ def _principled(bsdf, notes):
     sq = np.sqrt(np.clip(f0, 0.0, 0.9999))
     eta_equiv = (1.0 + sq) / (1.0 - sq)
     diffuse = base * (1.0 - metallic) * (1.0 - spec_trans)
+    if (metallic > 0.0 or spec_tint > 0.0) and any(n == "textured base_color replaced by its mean" for n in notes):
+        notes.append("textured base_color's tint of the specular lobe replaced by its mean")
     return _material(diffuse, 1.0, roughness ** 2, "ggx", eta_equiv, 0.0)
 
 
@@ -281,11 +335,7 @@ def _convert(bsdf, notes):
             notes.append("mask opacity folded into the reflectance")
         return mat
     try:
-        u, v = _uv_grid()
-        si = _local_si(len(u))
-        si.uv = mi.Point2f(u, v)
-        si.wi = mi.Vector3f(0, 0, 1)
-        rho = np.asarray(mi.Color3f(bsdf.eval_diffuse_reflectance(si)).numpy(), dtype=np.float64)
+        rho = np.asarray(mi.Color3f(bsdf.eval_diffuse_reflectance(_uv_grid_si())).numpy(), dtype=np.float64)
         diffuse = rho.mean(axis=1)
     except Exception:
         diffuse = np.zeros(3)
@@ -298,6 +348,7 @@ def material_from_bsdf(bsdf) -> SGMaterial:
     notes = []
     try:
         mat = _convert(bsdf, notes)
+        _add_textures(mat, bsdf, notes)
     except Exception as exc:  # defensive: an unexpected plugin configuration must not stop a render
         notes.append(f"conversion of {bsdf.class_name()} failed ({exc}); black")
         mat = _material(0.0)
@@ -307,6 +358,7 @@ def material_from_bsdf(bsdf) -> SGMaterial:
 
 def material_table(materials):
     """Stack SGMaterials into float32 arrays for upload: 'diffuse', 'specular', 'eta', 'k' (N, 3);
+    'diffuse_texture', 'specular_texture' (N, 3) (``texture_scale``);
     'alpha', 'diffuse_eta', 'ggx' (0/1), 'twosided' (0/1) (N,); the NDF's SG lobes
     'ndf_sharpness', 'ndf_amplitude' (N, sg.NDF_LOBES) (``sg.ndf_lobes``)."""
     vec = lambda key: np.asarray([getattr(m, key) for m in materials], dtype=np.float32).reshape(-1, 3)
@@ -315,6 +367,7 @@ def material_table(materials):
     return {
         "ndf_sharpness": lam.astype(np.float32), "ndf_amplitude": mu.astype(np.float32),
         "diffuse": vec("diffuse"), "specular": vec("specular"), "eta": vec("eta"), "k": vec("k"),
+        "diffuse_texture": vec("diffuse_texture"), "specular_texture": vec("specular_texture"),
         "alpha": scal([m.alpha for m in materials]),
         "ggx": scal([m.distribution == "ggx" for m in materials]),
         "diffuse_eta": scal([m.diffuse_eta for m in materials]),

@@ -50,7 +50,7 @@ from types import SimpleNamespace
 import drjit as dr
 import mitsuba as mi
 
-from . import cut, direct_estimate, kernel_function, lobe_energy, sg, triangle
+from . import cut, direct_estimate, kernel_function, lobe_energy, materials, sg, triangle
 from .reflected_light import held_blend, lobe_shape_factor, outgoing_factor, shape_factor, transmission
 from .visibility import raytrace, receiver as receiver_visibility
 
@@ -112,11 +112,26 @@ class Receiver:
         return lobe_shape_factor(w, self.lobe_axis, self.n, sharpness, self.lobe_stretch if stretched else None, c)
 
 
-def receiver(si, buffers, active):
-    """Gather the receiver material of each lane (by the BSDF's registry id) and build its lobe."""
+def receiver_texture(si, buffers, active):
+    """The factors (Color3f, Color3f) on the receiver material's diffuse and specular colours at
+    si where its reflectance is a texture (``materials.texture_scale``; 1 elsewhere)."""
+    key = dr.reinterpret_array(mi.UInt32, si.bsdf())
+    g3 = lambda name: dr.gather(mi.Color3f, buffers['mat_' + name], key, active)
+    return materials.texture_scale(si, g3('diffuse_texture'), g3('specular_texture'), active)
+
+
+def receiver(si, buffers, active, textured=False, texture=None):
+    """Gather the receiver material of each lane (by the BSDF's registry id) and build its lobe.
+    textured: some receiver's reflectance is a texture, its colours then scaled by `texture`
+    (the factors of ``receiver_texture``, e.g. averaged over a pixel) or, None, by those at si;
+    False keeps the BSDF calls out of the kernel."""
     key = dr.reinterpret_array(mi.UInt32, si.bsdf())
     g3 = lambda name: dr.gather(mi.Color3f, buffers['mat_' + name], key, active)
     g1 = lambda name: dr.gather(mi.Float, buffers['mat_' + name], key, active)
+    diffuse, specular = g3('diffuse'), g3('specular')
+    if textured:
+        scale_d, scale_s = receiver_texture(si, buffers, active) if texture is None else texture
+        diffuse, specular = diffuse * scale_d, specular * scale_s
     o = si.to_world(si.wi)
     n = mi.Vector3f(si.sh_frame.n)
     cos_o = dr.dot(n, o)
@@ -130,7 +145,7 @@ def receiver(si, buffers, active):
     axis = sg.reflect(o, n)                       # the warped lobes share their axis
     lams = [sg.warp_ndf_lobe(o, n, ndf('sharpness', k))[1] for k in range(sg.NDF_LOBES)]
     mus = [ndf('amplitude', k) * correction for k in range(sg.NDF_LOBES)]
-    return Receiver(p=si.p, n=n, o=o, cos_o=cos_o, diffuse=g3('diffuse'), specular=g3('specular'),
+    return Receiver(p=si.p, n=n, o=o, cos_o=cos_o, diffuse=diffuse, specular=specular,
                     alpha=alpha, ggx=ggx, eta=g3('eta'), k=g3('k'), diffuse_eta=g1('diffuse_eta'),
                     lobe_axis=axis, lobe_sharpness=lams, lobe_amplitude=mus,
                     lobe_stretch=sg.WarpStretch.of(axis, n, dr.sqrt(dr.clip(cos_o, sg.STRETCH_MIN_COS, 1.0))),

@@ -157,9 +157,10 @@ def held_blend(R, held, sharpness):
     return R + (1.0 - R) * part
 
 
-def reflected_light(tris, tri_material, incident, table):
+def reflected_light(tris, tri_material, incident, table, texture_scale):
     """Combine incident light with each triangle's material (tris: geometry.Triangles;
-    table: materials.material_table)."""
+    table: materials.material_table; texture_scale: the factors (N, 3), (N, 3) on each triangle's
+    diffuse and specular colours where its material is textured, ``scene_data._triangle_textures``)."""
     face_normals, shading_normals = tris.face_normals, tris.shading_normals
     N = len(face_normals)
     t = incident.triangle
@@ -178,7 +179,8 @@ def reflected_light(tris, tri_material, incident, table):
 
     # Diffuse part, summed per triangle and side.
     T_i = _np(transmission(_f(cos_i), _f(table['diffuse_eta'][m])))
-    Ld = table['diffuse'][m] / np.pi * (E * (cos_i * T_i)[:, None])
+    diffuse_scale, specular_scale = texture_scale
+    Ld = table['diffuse'][m] * diffuse_scale[t] / np.pi * (E * (cos_i * T_i)[:, None])
     diffuse = np.zeros((N, 2, 3))
     np.add.at(diffuse, (t, (sign < 0).astype(np.int64)), Ld)
 
@@ -186,6 +188,7 @@ def reflected_light(tris, tri_material, incident, table):
     g = table['specular'][m].max(axis=1) > 0
     t, m, i, n, cos_i, sign, E, inv_l, light, dist = (a[g] for a in (t, m, i, n, cos_i, sign, E, inv_l, light,
                                                                      dist))
+    E = E * specular_scale[t]                      # the lobes' amplitudes are linear in k_s
     rows = [_glossy_lobes(i, n, cos_i, E, inv_l, table, m, k) for k in range(table['ndf_sharpness'].shape[1])]
     amp, axis, lam, stretch, iso = (np.concatenate([r[f] for r in rows]) for f in range(5))
     deviation = np.tile(vertex_axis_deviation(tris, t, i, dist, sign, rows[0][1]), (len(rows), 1, 1))

@@ -48,9 +48,10 @@ SHADOW_SPLIT_LEVELS, SHADOW_SPLIT_LEVELS_HARD = 3, 6
 #: changes along its edges: found at this many points per edge, then by bisections
 #: (``_cut_along_shadow_lines``).
 SHADOW_EDGE_SAMPLES, SHADOW_EDGE_BISECTIONS = 16, 6
-#: The subdivision toward the lights and the first shadow splits take at most this share of
-#: ``max_triangles``, the subdivision toward nearby glossy surfaces at most NEAR_SUBDIVISION_SHARE
-#: more; the hard shadow boundaries' further splits and cuts may use the rest (``_subdivide``).
+#: The subdivision toward the lights and the first shadow splits add at most this share of
+#: ``max_triangles`` to the lit input triangles, the subdivision toward nearby glossy surfaces at
+#: most NEAR_SUBDIVISION_SHARE more; the hard shadow boundaries' further splits and cuts may use
+#: the rest (``_subdivide``, ``_budget``).
 LIGHT_SUBDIVISION_SHARE, NEAR_SUBDIVISION_SHARE = 0.1, 0.5
 #: Receiver-visibility shadow rays aim at a triangle's centroid and at these points toward each
 #: vertex (barycentric weight of the vertex).
@@ -58,6 +59,11 @@ VIS_TOWARD_VERTEX = 0.6
 #: A triangle whose visibility points' light spreads by more than this fraction of its largest
 #: is partly lit (``_visibility_targets``).
 PARTLY_LIT = 0.005
+#: A textured reflector triangle's colours are averaged over this many points of it, each found
+#: by a ray cast from this fraction of the triangle's longest edge off its facet
+#: (``_triangle_textures``).
+TEXTURE_POINTS = 16
+TEXTURE_LIFT = 0.1
 #: In the tree's 6-D split points a unit normal counts as this fraction of the scene diagonal.
 TREE_NORMAL_SCALE = 1.0 / 8.0
 
@@ -94,6 +100,7 @@ class SceneData:
     buffers: dict = field(default_factory=dict)
     leaf_first: object = None    # numpy (E,): first leaf position of each element (tree.leaf_spans)
     radiance_scale: float = 0.0  # a typical one-bounce radiance (``_radiance_scale``)
+    textured_receivers: bool = False  # some material's reflectance is a texture (``one_bounce.receiver``)
     stats: dict = field(default_factory=dict)
 
 
@@ -114,7 +121,7 @@ def prepare(scene, settings: Settings) -> SceneData:
 
     # 1. Materials, one per distinct BSDF.
     mats, keys, shape_mat = [], {}, []
-    for shape in shapes:
+    for shape in (p.shape for p in shapes):
         bsdf = shape.bsdf()
         key = bsdf_key(bsdf)
         if key not in keys:
@@ -129,11 +136,11 @@ def prepare(scene, settings: Settings) -> SceneData:
 
     # 2. Reflector triangles.
     parts, tri_mat, tri_group = [], [], []
-    for group, (shape, mat_index) in enumerate(zip(shapes, shape_mat)):
+    for group, (placed, mat_index) in enumerate(zip(shapes, shape_mat)):
         if not reflective[mat_index]:
             continue
         try:
-            tris = geometry.shape_triangles(shape)
+            tris = geometry.shape_triangles(placed.shape, placed.to_world)
         except ValueError as e:
             _warn_once(warned, f"{e}; it receives light but does not reflect any")
             continue
@@ -165,7 +172,8 @@ def prepare(scene, settings: Settings) -> SceneData:
     incident, point_light = lights.incident_light(scene, cen, fn, vis_points, tris.bulge, settings.area_samples,
                                      settings.light_visibility, settings.vsm_resolution)
     light_s = time.perf_counter() - timer
-    refl = reflected_light.reflected_light(tris, tri_mat, incident, table)
+    refl = reflected_light.reflected_light(tris, tri_mat, incident, table,
+                                           _triangle_textures(scene, shapes, tris, tri_mat, tri_group, table))
     vis_targets = _visibility_targets(tris, vis_points, geometry.stratified_barycentrics(settings.visibility_samples),
                                       point_light)
 
@@ -274,10 +282,57 @@ def prepare(scene, settings: Settings) -> SceneData:
              "%d glossy lobes from %d emitters; %d in %d trees (%d nodes, depth %d, built in %.2f s)",
              N, n_input, stats['diffuse_triangles'], stats['lobes'], len(emitters), N - n_loose,
              len(tree.roots), M, stats['tree_depth'], build_s)
+    textured_receivers = bool(table['diffuse_texture'][receivers].max() > 0
+                              or table['specular_texture'][receivers].max() > 0)
+    if textured_receivers:
+        log.info("sgreflect: textured receivers take their textures' colours averaged over each pixel")
     return SceneData(effects=effects, receiver_visibility=receiver_visibility, n_triangles=dr.opaque(mi.UInt32, N), n_loose=dr.opaque(mi.UInt32, n_loose),
                      n_roots=len(tree.roots), n_slots=dr.opaque(mi.UInt32, S), buffers=b,
                      leaf_first=leaf_first, stats=stats,
-                     radiance_scale=_radiance_scale(tris.areas[order], refl.diffuse[order], amplitude, sharpness, diag))
+                     radiance_scale=_radiance_scale(tris.areas[order], refl.diffuse[order], amplitude, sharpness, diag),
+                     textured_receivers=textured_receivers)
+
+
+def _triangle_textures(scene, shapes, tris, tri_mat, tri_group, table):
+    """The factors (N, 3), (N, 3) on each reflector triangle's diffuse and specular colours where
+    its material is textured (ones elsewhere): ``materials.texture_scale`` averaged over
+    TEXTURE_POINTS points of the triangle. Each point's surface interaction (its uv) comes from a
+    ray cast along the facet's normal from TEXTURE_LIFT of its longest edge above it (and, where that
+    hits another shape, from below), which finds a tessellated curved shape's true surface too;
+    a point whose rays hit other shapes only is left out, a triangle with none keeps the means."""
+    scales = np.ones((len(tris), 3)), np.ones((len(tris), 3))
+    d_inv, s_inv = table['diffuse_texture'][tri_mat], table['specular_texture'][tri_mat]
+    idx = np.nonzero((d_inv.max(axis=1) > 0) | (s_inv.max(axis=1) > 0))[0]
+    if not len(idx):
+        return scales
+    bary = geometry.stratified_barycentrics(TEXTURE_POINTS)
+    points = _pulled_in(tris.select(idx), np.einsum('sk,nkj->nsj', bary, tris.vertices[idx])).reshape(-1, 3)
+    V = tris.vertices[idx]
+    edge = np.linalg.norm(V - np.roll(V, 1, axis=1), axis=2).max(axis=1)
+    lift = np.repeat(TEXTURE_LIFT * edge + 1e-6 * _scene_diagonal(scene), len(bary))
+    normal = np.repeat(tris.face_normals[idx], len(bary), axis=0)
+    shape_ids = np.array([int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(p.shape))[0]) for p in shapes])
+    want = mi.UInt32(shape_ids[np.repeat(tri_group[idx], len(bary))].astype(np.uint32))
+    vec = lambda a: mi.Vector3f(*np.asarray(a, np.float32).T)
+    found, si = mi.Bool(False), None
+    for sign in (1.0, -1.0):
+        ray = mi.Ray3f(mi.Point3f(*(points + sign * lift[:, None] * normal).astype(np.float32).T), vec(-sign * normal))
+        ray.maxt = mi.Float((2.0 * lift).astype(np.float32))
+        hit = scene.ray_intersect(ray, ~found)
+        ok = ~found & hit.is_valid() & (dr.reinterpret_array(mi.UInt32, hit.shape) == want)
+        si = hit if si is None else dr.select(ok, hit, si)
+        found |= ok
+    log.info("sgreflect: %d textured reflector triangles take their textures' means over each triangle",
+             len(idx))
+    col = lambda a: mi.Color3f(*np.repeat(a[idx], len(bary), axis=0).astype(np.float32).T)
+    d, s = materials.texture_scale(si, col(d_inv), col(s_inv), found)
+    weight = np.asarray(found.numpy(), np.float64).reshape(len(idx), -1)
+    count = weight.sum(axis=1, keepdims=True)
+    for out, factor in zip(scales, (d, s)):
+        f = np.asarray(factor.numpy(), np.float64).T.reshape(len(idx), len(bary), 3)
+        mean = np.einsum('ns,nsc->nc', weight, f) / np.maximum(count, 1)
+        out[idx] = np.where(count > 0, mean, 1.0)
+    return scales
 
 
 def _receiver_visibility(scene, settings, tris, tree, diffuse, lobe_amplitude, lobe_sharpness, diag):
@@ -373,10 +428,13 @@ def _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warne
     returns the triangles and the index of the input triangle each comes from.
 
     Triangles that no light reaches from the front (or from either side, for two-sided
-    materials) reflect nothing and are dropped first.
+    materials; ``lights.facing_any_light``, tested at four points of each) reflect nothing and
+    are dropped: before the subdivision those already small enough, whose four points stand for
+    them, and those facing no light; after it the rest (a spot's cone inside a big floor
+    triangle misses all four of its points: the floor under a 22-degree spot was dropped, and a
+    glossy panel that mirrored it got 0.61 of the path tracer's light).
     """
-    lit = lights.facing_any_light(scene, tris, table['twosided'][tri_mat] > 0)
-    tris, tri_mat = tris.select(lit), tri_mat[lit]
+    twosided = table['twosided'][tri_mat] > 0
     diag = _scene_diagonal(scene)
     alpha = table['alpha'][tri_mat]
     glossy = table['specular'][tri_mat].max(axis=1) > 0
@@ -384,17 +442,25 @@ def _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warne
     ratio = np.where(glossy, EXTENT_RATIO_SHARP + t * (EXTENT_RATIO_DIFFUSE - EXTENT_RATIO_SHARP),
                      EXTENT_RATIO_DIFFUSE)
 
-    def target(cur, src):
-        # Near contact with a light the distance goes to 0; MIN_EXTENT_SCENE keeps that finite.
-        dist = np.maximum(_light_distance(scene, cur.centroids, emitters), MIN_EXTENT_SCENE * diag / ratio[src])
-        return np.minimum(ratio[src] * dist, EXTENT_RATIO_SCENE * diag)
+    def target_for(ratio):
+        def target(cur, src):
+            # Near contact with a light the distance goes to 0; MIN_EXTENT_SCENE keeps that finite.
+            dist = np.maximum(_light_distance(scene, cur.centroids, emitters), MIN_EXTENT_SCENE * diag / ratio[src])
+            return np.minimum(ratio[src] * dist, EXTENT_RATIO_SCENE * diag)
+        return target
 
-    out, src, capped = geometry.subdivide(tris, target, _light_budget(settings))
+    big = tris.max_edge > target_for(ratio)(tris, np.arange(len(tris)))
+    kept = lights.facing_any_light(scene, tris, twosided)
+    kept[big] |= lights.facing_any_light(scene, tris.select(big), twosided[big], delta_facing=True)
+    lit = np.nonzero(kept)[0]
+    out, src, capped = geometry.subdivide(tris.select(kept), target_for(ratio[kept]),
+                                          _budget(settings, LIGHT_SUBDIVISION_SHARE, len(lit)))
     if capped:
-        _warn_once(warned, f"subdivision stopped at {LIGHT_SUBDIVISION_SHARE:.0%} of max_triangles="
+        _warn_once(warned, f"subdivision stopped after adding {LIGHT_SUBDIVISION_SHARE:.0%} of max_triangles="
                            f"{settings.max_triangles}: some reflector triangles stay larger than the one-bounce "
                            "model wants (raise max_triangles)")
-    return out, np.nonzero(lit)[0][src]
+    reached = lights.facing_any_light(scene, out, twosided[lit][src])
+    return out.select(reached), lit[src[reached]]
 
 
 def _visibility_points(tris, count):
@@ -451,28 +517,30 @@ def _subdivide(scene, tris, tri_mat, table, emitters, settings, warned):
     Without light visibility there are no shadow boundaries to split along. Returns the
     triangles and the index of the input triangle each comes from."""
     tris, src = _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warned)
+    budget = lambda share: _budget(settings, share, len(np.unique(src)))    # the lit input triangles and more
     size, step1 = tris.max_edge, np.arange(len(tris))
     shadows = settings.light_visibility != 'none'
     if shadows:
         tris, s = _split_crossed(scene, tris, settings, warned, size / 2 ** SHADOW_SPLIT_LEVELS, False,
-                                 _light_budget(settings))
+                                 budget(LIGHT_SUBDIVISION_SHARE))
         step1 = step1[s]
-    tris, s = _subdivide_near_glossy_partners(scene, tris, tri_mat[src[step1]], table, settings, warned)
+    tris, s = _subdivide_near_glossy_partners(scene, tris, tri_mat[src[step1]], table, settings, warned,
+                                              budget(LIGHT_SUBDIVISION_SHARE + NEAR_SUBDIVISION_SHARE))
     step1 = step1[s]
     if shadows:
         tris, s = _split_crossed(scene, tris, settings, warned, size[step1] / 2 ** SHADOW_SPLIT_LEVELS_HARD,
-                                 True, settings.max_triangles)
+                                 True, budget(1.0))
         step1 = step1[s]
-        tris, s = _cut_along_shadow_lines(scene, tris, settings, warned)
+        tris, s = _cut_along_shadow_lines(scene, tris, settings, warned, budget(1.0))
         step1 = step1[s]
     return tris, src[step1]
 
 
-def _subdivide_near_glossy_partners(scene, tris, tri_mat, table, settings, warned):
+def _subdivide_near_glossy_partners(scene, tris, tri_mat, table, settings, warned, budget):
     """Subdivide the triangles (`tri_mat`: their material rows of `table`) until each is small
     against the distance to the nearest surface it exchanges glossy light with (EXTENT_RATIO_NEAR;
-    ``_nearest_glossy_partner``), within NEAR_SUBDIVISION_SHARE of max_triangles more than
-    the lights' share; returns the triangles and the index of the input triangle each comes from."""
+    ``_nearest_glossy_partner``), to at most `budget` triangles; returns the triangles and the
+    index of the input triangle each comes from."""
     glossy = table['specular'][tri_mat].max(axis=1) > 0
     twosided = table['twosided'][tri_mat] > 0
     smallest = MIN_EXTENT_SCENE * _scene_diagonal(scene)
@@ -481,7 +549,6 @@ def _subdivide_near_glossy_partners(scene, tris, tri_mat, table, settings, warne
         near = _nearest_glossy_partner(scene, cur, glossy[src], twosided[src])
         return np.maximum(EXTENT_RATIO_NEAR * near, smallest)
 
-    budget = int((LIGHT_SUBDIVISION_SHARE + NEAR_SUBDIVISION_SHARE) * settings.max_triangles)
     out, src, capped = geometry.subdivide(tris, target, budget)
     if capped:
         _warn_once(warned, f"the subdivision toward nearby glossy surfaces stopped at {budget} triangles "
@@ -489,7 +556,7 @@ def _subdivide_near_glossy_partners(scene, tris, tri_mat, table, settings, warne
     return out, src
 
 
-def _cut_along_shadow_lines(scene, tris, settings, warned):
+def _cut_along_shadow_lines(scene, tris, settings, warned, budget):
     """Cut each triangle that a hard shadow boundary still crosses along it: where the light
     changes once along each of two of its edges (SHADOW_EDGE_SAMPLES points on each, the change
     then found by SHADOW_EDGE_BISECTIONS bisections), the triangle is cut along the segment
@@ -499,9 +566,9 @@ def _cut_along_shadow_lines(scene, tris, settings, warned):
     it as dark as its mean, half of it at the foot. A triangle the boundary crosses otherwise (a
     shadow's corner, a curved edge) is left whole. Returns the triangles (a cut one as three) and
     the index of the input triangle each comes from. Each cut adds two triangles; where
-    max_triangles leaves room for fewer, the largest crossed triangles are cut."""
+    `budget` (triangles in all) leaves room for fewer, the largest crossed triangles are cut."""
     crossed = lights.shadow_crossed(scene, tris, _visibility_points(tris, settings.visibility_samples), hard_only=True)
-    room = max((settings.max_triangles - len(tris)) // 2, 0)
+    room = max((budget - len(tris)) // 2, 0)
     if crossed.sum() > room:
         _warn_once(warned, f"{int(crossed.sum()) - room} triangles that a hard shadow boundary crosses are not "
                            f"cut along it (max_triangles={settings.max_triangles}; raise max_triangles)")
@@ -566,9 +633,12 @@ def _split_crossed(scene, tris, settings, warned, smallest, hard_only, budget):
     return out, src
 
 
-def _light_budget(settings):
-    """Triangles the subdivision toward the lights (and the first shadow splits) may make."""
-    return int(LIGHT_SUBDIVISION_SHARE * settings.max_triangles)
+def _budget(settings, share, base):
+    """Triangles a subdivision stage may leave: the `base` lit input triangles and `share` of
+    max_triangles more. max_triangles caps what subdivision adds, so that a dense mesh's own
+    triangles do not use it up (a 40000-triangle sphere left its floor unsplit: two triangles
+    for the floor's whole light and shadow, indirect rel L1 0.37)."""
+    return base + int(share * settings.max_triangles)
 
 
 def decide_effects(requested, has_diffuse_reflector, has_glossy_reflector,

@@ -210,13 +210,20 @@ def test_a_sharp_mirror_shows_the_floor_it_reflects_as_quadrature_does():
 
 
 def test_registration_follows_variant():
+    """Registered again on every variant change; scalar variants and those whose colours are not
+    RGB (spectral, mono, polarised: they crashed deep in the pre-render step) are refused by name."""
     assert "SGReflectIntegrator" in str(mi.load_dict({"type": "sgreflect"}))
-    mi.set_variant("scalar_rgb")
-    try:
-        with pytest.raises(Exception, match="scalar"):
-            mi.load_dict({"type": "sgreflect"})
-    finally:
-        mi.set_variant("llvm_ad_rgb")
+    for variant, message in (("scalar_rgb", "scalar variant 'scalar_rgb'"),
+                             ("llvm_ad_spectral", "'llvm_ad_spectral': its one-bounce model works in RGB"),
+                             ("llvm_ad_mono", "'llvm_ad_mono'")):
+        if variant not in mi.variants():
+            continue
+        mi.set_variant(variant)
+        try:
+            with pytest.raises(Exception, match=message):
+                mi.load_dict({"type": "sgreflect"})
+        finally:
+            mi.set_variant("llvm_ad_rgb")
     assert "SGReflectIntegrator" in str(mi.load_dict({"type": "sgreflect"}))
 
 
@@ -345,7 +352,7 @@ def test_triangles_that_a_shadow_crosses_are_split(monkeypatch):
     assert none.stats["triangles"] < scene_data.prepare(scene, scene_data.Settings()).stats["triangles"]
 
 
-def _uncut(scene, tris, settings, warned):
+def _uncut(scene, tris, settings, warned, budget):
     """scene_data._cut_along_shadow_lines cutting nothing."""
     return tris, np.arange(len(tris))
 
@@ -448,6 +455,105 @@ def test_sphere_reflector_matches_path_tracer():
     assert abs(e - 1) < 0.15 and l1 < 0.35
 
 
+#: A turn, a shift and a mirror (x -> -x), and the panel and ball they move (rough silver, GGX gold).
+MIRROR = T().translate([0.1, 0.0, 0.05]).rotate([0, 1, 0], 20).scale([-1, 1, 1])
+TURN = T().translate([0.1, 0.0, 0.05]).rotate([0, 1, 0], 20)
+PANEL_AT = T().translate([0, 0.6, -0.8]).scale([0.9, 0.6, 1])
+BALL_AT = T().translate([0.5, 0.3, 0.2]).scale(0.25)
+
+
+def _against_path_tracer(scene, label, spp, integrator=None):
+    """(energy ratio, rel L1) of sgreflect's indirect light against path max_depth 3 minus 2, printed."""
+    ours = render(scene, integrator or {"type": "sgreflect", "direct": False}, 1)
+    ref = indirect_reference(scene, spp, passes=2)
+    e, l1 = energy_ratio(ours, ref), relative_l1(ours, ref)
+    print(f"{label}: energy ratio {e:.3f}, relative L1 {l1:.3f}")
+    return e, l1
+
+
+def _panel_and_ball(placement, instanced):
+    """The floor with the panel and the ball moved by `placement`: as shapes of their own, or
+    as a shapegroup placed by an instance."""
+    d = plane_and_panel(rough_conductor(0.2), res=32)
+    panel = d.pop("panel")
+    ball = {"type": "sphere", "bsdf": rough_conductor(0.1, "ggx", "Au")}
+    if instanced:
+        d["group"] = {"type": "shapegroup", "panel": dict(panel, to_world=PANEL_AT), "ball": dict(ball, to_world=BALL_AT)}
+        d["placed"] = {"type": "instance", "shapegroup": {"type": "ref", "id": "group"}, "to_world": placement}
+    else:
+        d["panel"], d["ball"] = dict(panel, to_world=placement @ PANEL_AT), dict(ball, to_world=placement @ BALL_AT)
+    return d
+
+
+def test_instances_reflect_as_the_shapes_they_place():
+    """A shapegroup (a one-sided mesh and an analytic sphere) placed by an instance: turned, the
+    same image as the two shapes placed there themselves; mirrored too (Mitsuba moves an
+    instance's normals with its transform, not its winding), the path tracer's light."""
+    own = render(_panel_and_ball(TURN, False), {"type": "sgreflect", "direct": False}, 1)
+    placed = render(_panel_and_ball(TURN, True), {"type": "sgreflect", "direct": False}, 1)
+    assert own.sum() > 0 and relative_l1(placed, own) < 2e-3
+    e, l1 = _against_path_tracer(_panel_and_ball(MIRROR, True), "mirrored instance", 1024)
+    assert abs(e - 1) < 0.05 and l1 < 0.12
+
+
+def test_a_mirrored_one_sided_mesh_reflects_from_its_shading_side():
+    """Under a mirroring to_world Mitsuba moves a mesh's vertices and vertex normals but keeps its
+    winding, so the face normal points away from the normals, and its one-sided BSDF reflects on
+    the normals' side (the shading frame's). Taken by the winding, the panel reflected on the
+    wrong side: energy 0.66, rel L1 0.35 against the path tracer."""
+    e, l1 = _against_path_tracer(_panel_and_ball(MIRROR, False), "mirrored shapes", 1024)
+    assert abs(e - 1) < 0.05 and l1 < 0.12
+
+
+@pytest.mark.parametrize("light", [
+    {"type": "spot", "cutoff_angle": 22, "beam_width": 20, "intensity": {"type": "rgb", "value": 8.0},
+     "to_world": T().look_at(origin=[0.5, 2.0, 1.5], target=[0, 0.3, -0.5], up=[0, 1, 0])},
+    {"type": "projector", "fov": 40, "scale": 4.0,
+     "to_world": T().look_at(origin=[0.5, 2.0, 1.5], target=[0, 0.3, -0.5], up=[0, 1, 0])}],
+    ids=["spot", "projector"])
+def test_a_light_cone_inside_a_big_triangle_is_reflected(light):
+    """A narrow spot's cone (a projector's frustum) falls inside one of the floor's two triangles,
+    between the four points at which the pre-render step tests whether light reaches it: the
+    floor must still be subdivided and reflect it. (It was dropped as unlit: the glossy panel that
+    mirrors it got 0.61 of the path tracer's light; energy 0.84 / 0.83, rel L1 0.195 / 0.226.)"""
+    e, l1 = _against_path_tracer(plane_and_panel(rough_conductor(0.2), res=32, light=light), light["type"], 4096)
+    assert abs(e - 1) < 0.05 and l1 < 0.1
+
+
+def _sphere_mesh(n, centre, radius):
+    """A UV sphere as a mesh of 4 n^2 triangles with vertex normals."""
+    theta, phi = np.meshgrid(np.linspace(0, np.pi, n + 1), np.linspace(0, 2 * np.pi, 2 * n + 1), indexing="ij")
+    N = np.stack([np.sin(theta) * np.cos(phi), np.cos(theta), np.sin(theta) * np.sin(phi)], -1).reshape(-1, 3)
+    idx = np.arange(N.shape[0]).reshape(n + 1, 2 * n + 1)
+    a, b, c, d = idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]
+    F = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
+    mesh = mi.Mesh("ball", len(N), len(F), has_vertex_normals=True)
+    p = mi.traverse(mesh)
+    p["vertex_positions"] = mi.Float((N * radius + centre).astype(np.float32).ravel())
+    p["vertex_normals"] = mi.Float(N.astype(np.float32).ravel())
+    p["faces"] = mi.UInt32(F.astype(np.uint32).ravel())
+    p.update()
+    return mesh
+
+
+def test_a_dense_mesh_leaves_room_to_subdivide_the_floor():
+    """max_triangles caps what subdivision adds: a glossy sphere mesh with more lit triangles than
+    the subdivision's share of it still leaves the floor under it split toward the light and
+    along the sphere's shadow. (With the cap on the total, the sphere's 1150 lit triangles left
+    no room: 138 diffusely lit triangles, rel L1 0.357 and energy 0.913 against the path tracer.)"""
+    d = plane_and_panel(diffuse(0.5), res=24)
+    del d["panel"]
+    ball = _sphere_mesh(24, np.array([0.0, 0.45, -0.3]), 0.4)
+    ball.set_bsdf(mi.load_dict(rough_conductor(0.2, "ggx", "Cu")))
+    d["ball"] = ball
+    scene = mi.load_dict(d)
+    integ = mi.load_dict({"type": "sgreflect", "direct": False, "max_triangles": 2000})
+    e, l1 = _against_path_tracer(scene, "dense sphere mesh", 1024, integ)
+    print(f"{integ.data.stats['diffuse_triangles']} diffusely lit triangles")
+    assert integ.data.stats["input_triangles"] > 1000 and integ.data.stats["diffuse_triangles"] > 500
+    assert abs(e - 1) < 0.1 and l1 < 0.25
+
+
 @pytest.mark.parametrize("scale", [1e-3, 1e3])
 def test_scene_scale_does_not_matter(scale):
     def scaled(s):
@@ -473,7 +579,7 @@ def test_image_does_not_depend_on_the_order_shapes_and_lights_are_declared_in():
     d["light_2"] = {"type": "point", "position": [-1.0, 1.5, 1.0], "intensity": {"type": "rgb", "value": 3.0}}
     reverse = {"type": "scene", **{k: v for k, v in reversed(list(d.items())) if k != "type"}}
     scenes = [mi.load_dict(d), mi.load_dict(reverse)]
-    orders = [[s.id() for s in scene_order.shapes(sc)] for sc in scenes]
+    orders = [[p.shape.id() for p in scene_order.shapes(sc)] for sc in scenes]
     assert orders[0] == orders[1]
     lights = [[e.id() for e in scene_order.emitters(sc)] for sc in scenes]
     assert lights[0] == lights[1]
@@ -534,7 +640,7 @@ def test_edge_pixels_take_each_surfaces_share_shading_only_what_no_centre_sees(t
     def light(x):
         return dr.select(x < 2.3, 1.0 + x, dr.select((x >= 2.56) & (x < 2.7), 20.0, dr.select(x < 6.0, 5.0, 0.0)))
 
-    def shade(ray, cuts):
+    def shade(ray, cuts, texture):
         rays["shaded"] += dr.width(ray.o.x)
         return mi.Color3f(light(film_x(ray)))
     img = indirect_pass.render(shade, surface, sensor, edge_spp=spp)[..., 0]
@@ -582,7 +688,7 @@ def test_non_finite_indirect_light_is_reported_and_set_to_zero():
     sensor = mi.load_dict({"type": "perspective", "film": {"type": "hdrfilm", "width": 6, "height": 4,
                                                            "rfilter": {"type": "box"}}})
 
-    def shade(ray, cuts):
+    def shade(ray, cuts, texture):
         return dr.select(ray.d.x > 0, mi.Color3f(dr.nan, 1.0, dr.inf), mi.Color3f(2.0))
 
     def surface(ray):

@@ -144,19 +144,55 @@ def test_diffuse_exact():
         assert np.all(rel(implied_fcos(m, wi, wo), ref) < 1e-5)
 
 
-def test_textured_diffuse_mean():
-    bsdf = load({"type": "diffuse", "reflectance": {"type": "checkerboard",
-                                                    "color0": {"type": "rgb", "value": [0.4, 0.1, 0.0]},
-                                                    "color1": {"type": "rgb", "value": [0.2, 0.3, 1.0]}}})
-    m = material_from_bsdf(bsdf)
+def _scale_at(m, bsdf, u, v):
+    """materials.texture_scale of SG material m (of `bsdf`) at uv points (u, v) of a surface that
+    carries `bsdf`: (diffuse, specular) factors, each (n, 3)."""
+    shape = mi.load_dict({"type": "rectangle", "bsdf": bsdf})
+    si = dr.zeros(mi.SurfaceInteraction3f, len(u))
+    si.uv = mi.Point2f(np.asarray(u, np.float32), np.asarray(v, np.float32))
+    si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
+    si.wi = mi.Vector3f(0, 0, 1)
+    si.shape = mi.ShapePtr(shape)
+    col = lambda a: mi.Color3f(*(float(x) for x in a))
+    d, s = materials.texture_scale(si, col(m.diffuse_texture), col(m.specular_texture), True)
+    return tuple(np.asarray(c.numpy(), np.float64).reshape(3, -1).T for c in (d, s))
+
+
+def test_textured_reflectances_are_their_means_times_the_textures_factor():
+    """The material keeps the uv mean; texture_scale gives the texture's value over that mean
+    (checkerboard: Mitsuba's cells are uv's halves, so (0.25, 0.25) is color0's cell)."""
+    c0, c1 = np.array([0.4, 0.1, 0.0]), np.array([0.2, 0.3, 1.0])
+    checker = {"type": "checkerboard", "color0": {"type": "rgb", "value": c0.tolist()},
+               "color1": {"type": "rgb", "value": c1.tolist()}}
+    spec = dict(checker, color0={"type": "rgb", "value": [0.9, 0.5, 0.2]})
+    for d in ({"type": "diffuse", "reflectance": checker},
+              {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": checker}},
+              {"type": "roughplastic", "diffuse_reflectance": checker, "specular_reflectance": spec},
+              {"type": "principled", "base_color": checker}):
+        bsdf = load(d)
+        m = material_from_bsdf(bsdf)
+        assert "textured reflectance" not in m.approximation and "textured diffuse_reflectance" not in m.approximation
+        mean = (c0 + c1) / 2
+        assert np.allclose(m.diffuse_texture, 1.0 / mean, rtol=1e-5), d   # where the mean is 0: 0
+        f_d, f_s = _scale_at(m, bsdf, [0.25, 0.75], [0.25, 0.25])
+        assert np.allclose(f_d, [c0 / mean, c1 / mean], rtol=1e-4), d
+        if d["type"] == "roughplastic":
+            s_mean = (np.array([0.9, 0.5, 0.2]) + c1) / 2
+            assert np.allclose(f_s, [[0.9, 0.5, 0.2] / s_mean, c1 / s_mean], rtol=1e-4)
+        else:
+            assert np.all(f_s == 1.0)
+    m = material_from_bsdf(load({"type": "diffuse", "reflectance": checker}))
     assert np.allclose(m.diffuse, [0.3, 0.2, 0.5], atol=1e-6)
-    assert "textured reflectance" in m.approximation
     data = np.random.default_rng(1).uniform(0, 1, (8, 8, 3)).astype(np.float32)
-    bmp = load({"type": "diffuse", "reflectance": {"type": "bitmap", "bitmap": mi.Bitmap(data),
-                                                   "raw": True}})
+    bmp = load({"type": "diffuse", "reflectance": {"type": "bitmap", "bitmap": mi.Bitmap(data), "raw": True}})
     m = material_from_bsdf(bmp)
     assert np.allclose(m.diffuse, data.reshape(-1, 3).mean(0), atol=2e-3)   # bilinear, wrapped
-    assert "textured reflectance" in m.approximation
+    f_d, _ = _scale_at(m, bmp, [1 / 16, 11 / 16], [1 / 16, 5 / 16])       # texel centres
+    assert np.allclose(f_d * m.diffuse, [data[0, 0], data[2, 5]], rtol=1e-4)
+    # uniform reflectance: no texture; a textured roughness stays at its mean, with a note
+    assert not material_from_bsdf(load({"type": "diffuse"})).diffuse_texture.any()
+    rough = material_from_bsdf(load({"type": "roughconductor", "alpha": dict(checker, color0=0.1, color1=0.3)}))
+    assert not rough.specular_texture.any() and "textured alpha replaced by its mean" in rough.approximation
 
 
 # ----------------------------------------------------------------------------- conductors
@@ -348,6 +384,7 @@ def test_material_table():
                                                    {"type": "twosided", "bsdf": {"type": "plastic"}})]
     tab = material_table(mats)
     assert set(tab) == {"diffuse", "specular", "alpha", "ggx", "eta", "k", "diffuse_eta", "twosided",
+                        "diffuse_texture", "specular_texture",
                         "ndf_sharpness", "ndf_amplitude"}
     assert tab["ndf_sharpness"].shape == tab["ndf_amplitude"].shape == (3, sg.NDF_LOBES)
     assert np.all(tab["ndf_amplitude"][0, 1:] == 0) and np.all(tab["ndf_amplitude"][1] > 0)  # Beckmann 1 lobe, GGX all

@@ -67,9 +67,9 @@ class SurfaceSampler:
 
     def __init__(self, scene, diagonal):
         tris = []
-        for shape in scene_order.shapes(scene):
+        for placed in scene_order.shapes(scene):
             try:
-                tris.append(geometry.shape_triangles(shape))
+                tris.append(geometry.shape_triangles(placed.shape, placed.to_world))
             except ValueError as e:
                 log.warning("sgreflect: %s; it casts no shadow in the imperfect shadow maps", e)
         V = np.concatenate([t.vertices for t in tris]) if tris else np.zeros((0, 3, 3))
