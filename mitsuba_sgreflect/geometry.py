@@ -25,12 +25,17 @@ class Triangles:
 
     vertices: (N, 3, 3) positions; normals: (N, 3, 3) unit vertex normals, oriented to the side of
     the geometric normal (v1 - v0) x (v2 - v0), which is Mitsuba's outward face normal.
-    curvature: (N,) largest curvature 1/R of the true surface a facet stands for (0 for meshes,
-    which Mitsuba intersects as they are; > 0 for tessellated analytic shapes).
+    bulge: (N,) upper bound of the distance between a facet and the curved surface it stands for
+    (0 for meshes, which Mitsuba intersects as they are; > 0 for tessellated analytic shapes).
+    Shadow rays start and end this far off the facet, so that the analytic shape Mitsuba
+    intersects does not shadow its own tessellation. The pieces a facet is subdivided into lie in
+    its plane and keep its bulge: taken from their own smaller edges, the sphere's facets split
+    toward the floor it stands on found themselves in its shadow (the floor's caustic next to the
+    contact 0.83 of the path tracer's light).
     """
     vertices: np.ndarray
     normals: np.ndarray
-    curvature: np.ndarray
+    bulge: np.ndarray
 
     def __len__(self):
         return len(self.vertices)
@@ -56,16 +61,6 @@ class Triangles:
         return n
 
     @property
-    def bulge(self):
-        """Upper bound of the distance between a facet and the curved surface it stands for.
-
-        Shadow rays start and end this far off the facet, so that the analytic shape Mitsuba
-        intersects does not shadow its own tessellation (the sagitta of a facet of edge e on a
-        sphere of radius R is about e^2 / (6R)).
-        """
-        return self.curvature * self.max_edge ** 2 / 4.0
-
-    @property
     def max_edge(self):
         v = self.vertices
         return np.max(np.stack([np.linalg.norm(v[:, (k + 1) % 3] - v[:, k], axis=1) for k in range(3)]), axis=0)
@@ -75,7 +70,7 @@ class Triangles:
         return np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
 
     def select(self, mask):
-        return Triangles(self.vertices[mask], self.normals[mask], self.curvature[mask])
+        return Triangles(self.vertices[mask], self.normals[mask], self.bulge[mask])
 
 
 def _normalize(v):
@@ -94,14 +89,13 @@ def shape_triangles(shape, to_world=None):
 def _transformed(tris, M):
     """Triangles moved by the affine transform M (4, 4): points by M, normals by its inverse
     transpose (as Mitsuba moves an instance's normals); a mirroring M reverses the vertex order,
-    so that the face normal stays on the side of the moved normals. Curvature grows by at most
-    the inverse of M's smallest scale."""
+    so that the face normal stays on the side of the moved normals. The bulge grows by at most
+    M's largest scale."""
     A = M[:3, :3]
     order = [0, 2, 1] if np.linalg.det(A) < 0 else [0, 1, 2]
     V = (tris.vertices @ A.T + M[:3, 3])[:, order]
     N = _normalize(tris.normals @ np.linalg.inv(A))[:, order]
-    smallest = np.linalg.svd(A, compute_uv=False).min()
-    return Triangles(V, N, tris.curvature / max(smallest, 1e-30))
+    return Triangles(V, N, tris.bulge * np.linalg.svd(A, compute_uv=False).max())
 
 
 def _shape_triangles(shape):
@@ -158,7 +152,11 @@ def _oriented_like(shape, tri, N):
 
 
 def _with_normals(tri, N, curvature):
-    t = Triangles(tri, np.zeros_like(tri), np.full(len(tri), float(curvature)))
+    """Triangles with vertex normals N (None: the face normals) and the bulge of facets on a
+    surface of largest curvature 1/R `curvature`: curvature e^2 / 4 for a facet of longest edge
+    e (the sagitta of a chord of length e on a sphere of radius R is about e^2 / (8R))."""
+    t = Triangles(tri, np.zeros_like(tri), np.zeros(len(tri)))
+    t.bulge = float(curvature) * t.max_edge ** 2 / 4.0
     fn = t.face_normals
     if N is None:
         N = np.repeat(fn[:, None, :], 3, axis=1)
@@ -174,7 +172,7 @@ def _with_normals(tri, N, curvature):
         bad = (np.einsum('ikj,ij->ik', N, fn) <= 0) | ~np.isfinite(N).all(axis=2)
         N = np.where(bad[..., None], fn[:, None, :], N)
     keep = t.areas > 0          # zero-area triangles reflect nothing
-    return Triangles(tri[keep], N[keep], t.curvature[keep])
+    return Triangles(tri[keep], N[keep], t.bulge[keep])
 
 
 def _grid(nu, nv, f):
@@ -245,9 +243,9 @@ def subdivide(tris, target_edge, budget):
         src = np.concatenate([src[~split], src4])
         if capped:
             break
-        children = Triangles(V4, N4, tris.curvature[src4])
+        children = Triangles(V4, N4, tris.bulge[src4])
         excess = np.concatenate([kept, children.max_edge / target_edge(children, src4)])
-    return Triangles(V, N, tris.curvature[src]), src, capped
+    return Triangles(V, N, tris.bulge[src]), src, capped
 
 
 def cut_through_edges(tris, lone, t_next, t_prev):
@@ -278,7 +276,7 @@ def cut_through_edges(tris, lone, t_next, t_prev):
                             np.where(short, np.stack([nP, nb, nc], 1), np.stack([nP, nb, nQ], 1)),
                             np.where(short, np.stack([nP, nc, nQ], 1), np.stack([nb, nc, nQ], 1))])
     src = np.tile(np.arange(n), 3)
-    return Triangles(V_out, N_out, tris.curvature[src]), src
+    return Triangles(V_out, N_out, tris.bulge[src]), src
 
 
 def _split4(V, N):

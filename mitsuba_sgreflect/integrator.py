@@ -106,8 +106,8 @@ def make_integrator_class():
            - |float|
            - A cut through the reflector tree stops refining a node once its error bound is below
              this fraction of the receiver's estimated total (its one-bounce light, plus its
-             direct light where ``direct`` is on); 0 refines to every triangle (brute force).
-             (Default: 0.01)
+             direct light where ``direct`` is on); 0 refines to every triangle (brute force:
+             ``max_cut`` and ``cut_spacing`` then do not apply). (Default: 0.01)
          * - max_cut
            - |int|
            - Largest cut per receiver, in tree nodes and triangles. (Default: 1000)
@@ -184,7 +184,8 @@ def make_integrator_class():
             self._in_base_render = False
             # opaque, so that changing them does not compile the kernel again
             self._cut_error = dr.opaque(mi.Float, self.opts["cut_error"])
-            self._max_cut = dr.opaque(mi.Float, self.opts["max_cut"])
+            # brute force (cut_error 0) refines to every triangle whatever max_cut says
+            self._max_cut = dr.opaque(mi.Float, self.opts["max_cut"] if self.opts["cut_error"] > 0 else np.inf)
 
         def properties(self):
             """The properties as a dict for mi.load_dict, e.g. to build a variant of this integrator."""
@@ -244,8 +245,9 @@ def make_integrator_class():
             return img + mi.TensorXf(full)
 
         def _shared_cut_pass(self):
-            """The pixel pass with cuts every ``cut_spacing`` pixels, or None (a cut per pixel)."""
-            if self.opts["cut_spacing"] == 1 or not self.data.n_roots:
+            """The pixel pass with cuts every ``cut_spacing`` pixels, or None (a cut per pixel;
+            brute force, cut_error 0, has nothing to share)."""
+            if self.opts["cut_spacing"] == 1 or not self.data.n_roots or self.opts["cut_error"] == 0:
                 return None
             cap = cut.record_capacity(self.opts["max_cut"], self.data.n_roots)
             return indirect_pass.SharedCutPass(self.opts["cut_spacing"], cap, self.data.leaf_first)

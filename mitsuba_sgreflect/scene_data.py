@@ -158,7 +158,7 @@ def prepare(scene, settings: Settings) -> SceneData:
         raise ValueError("sgreflect: the scene has no surface that reflects light (every shape is "
                          "black or cannot be tessellated); nothing to reflect")
     tris = geometry.Triangles(*(np.concatenate([getattr(p, f) for p in parts])
-                                for f in ('vertices', 'normals', 'curvature')))
+                                for f in ('vertices', 'normals', 'bulge')))
     tri_mat, tri_group = np.concatenate(tri_mat), np.concatenate(tri_group)
     n_input = len(tris)
 
@@ -610,7 +610,7 @@ def _cut_along_shadow_lines(scene, tris, settings, warned, budget):
     index = index[ok]
     whole = np.setdiff1d(np.arange(len(tris)), index)
     out = geometry.Triangles(*(np.concatenate([getattr(tris, f)[whole], getattr(pieces, f)])
-                               for f in ('vertices', 'normals', 'curvature')))
+                               for f in ('vertices', 'normals', 'bulge')))
     return out, np.concatenate([whole, index[piece_src]])
 
 

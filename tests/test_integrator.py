@@ -554,6 +554,27 @@ def test_a_dense_mesh_leaves_room_to_subdivide_the_floor():
     assert abs(e - 1) < 0.1 and l1 < 0.25
 
 
+@pytest.mark.parametrize("shape", [
+    {"type": "sphere", "to_world": T().translate([0, 0.4, -0.4]).scale(0.4), "bsdf": rough_conductor(0.2, "ggx")},
+    {"type": "cylinder", "to_world": T().translate([0, 0, -0.6]).rotate([1, 0, 0], -90).scale([0.4, 0.4, 0.8]),
+     "bsdf": rough_conductor(0.15)}], ids=["sphere", "cylinder"])
+def test_a_curved_reflector_lights_the_floor_it_stands_on(shape):
+    """A tessellated sphere (cylinder) touching the floor: its facets near the floor are split
+    toward it, and the pieces must keep their facet's lift off the tessellation, or the true
+    surface shadows them (the floor's light 0.83 / 0.82 of the path tracer's, the caustic next to
+    the contact missing; the same with the lift: 0.96 / 0.94)."""
+    d = plane_and_panel(diffuse(0.6), res=24)
+    del d["panel"]
+    d["reflector"] = shape
+    scene = mi.load_dict(d)
+    ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
+    ref = indirect_reference(scene, spp=4096, passes=2)
+    floor = ~indirect_pass.shape_mask(scene, "reflector")
+    e, e_floor = energy_ratio(ours, ref), energy_ratio(ours[floor], ref[floor])
+    print(f"{shape['type']}: energy ratio {e:.3f}, on the floor {e_floor:.3f}, relative L1 {relative_l1(ours, ref):.3f}")
+    assert abs(e - 1) < 0.06 and abs(e_floor - 1) < 0.09
+
+
 @pytest.mark.parametrize("scale", [1e-3, 1e3])
 def test_scene_scale_does_not_matter(scale):
     def scaled(s):

@@ -224,9 +224,12 @@ def test_tree_agrees_with_brute_force(ball):
 
 
 def test_zero_cut_error_reproduces_brute_force(ball):
+    """cut_error 0 is brute force whatever max_cut and cut_spacing say (with the default max_cut
+    it stopped at 1000 elements, deepest first: on a panel over a glossy floor 0.58 of the light)."""
     sc, base, brute = ball
-    img = render(sc, {**base, "cut_error": 0.0, "max_cut": 100000}, 1)
-    assert relative_l1(img, brute) < 1e-4
+    for knobs in ({"max_cut": 100000}, {"max_cut": 30, "cut_spacing": 4}):
+        img = render(sc, {**base, "cut_error": 0.0, **knobs}, 1)
+        assert relative_l1(img, brute) < 1e-4, knobs
 
 
 def test_tighter_knobs_never_make_the_image_worse(ball):
