@@ -179,6 +179,7 @@ def make_integrator_class():
             self.direct_integrator = mi.load_dict({"type": "direct", "hide_emitters": self.hide_emitters})
             self._scene = None
             self._fingerprint = None
+            self._lens_reported = set()        # sensors whose aperture was reported (render())
             self.data = None
             self._indirect_in_sample = True    # False while render() runs the direct pass alone
             self._in_base_render = False
@@ -232,6 +233,11 @@ def make_integrator_class():
                     self._indirect_in_sample = True
             if single:
                 return img
+            if sensor.needs_aperture_sample() and sensor not in self._lens_reported:
+                self._lens_reported.add(sensor)
+                log.warning("sgreflect: sensor '%s' (%s) has an aperture; the one-bounce light is rendered "
+                            "through its centre, without the depth of field of the direct light",
+                            sensor.id(), sensor.class_name())
             texture_fn = (lambda ray: self._texture(scene, ray)) if self.data.textured_receivers else None
             ind = indirect_pass.render(
                 lambda ray, cuts, texture: self._shade_indirect(scene, ray, cuts=cuts, texture=texture)[0],

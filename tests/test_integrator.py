@@ -703,6 +703,24 @@ def test_environment_light_is_direct_only_and_reported():
     assert np.all(np.isfinite(with_env)) and np.allclose(with_env, without, atol=1e-6)
 
 
+def test_a_lens_aperture_is_reported_once():
+    """A thin-lens sensor's depth of field is not in the one-bounce light (it is rendered through
+    the lens centre): said once per sensor, however many renders; a pinhole says nothing."""
+    d = plane_and_panel(rough_conductor(0.2), res=8)
+    pinhole = mi.load_dict(d)
+    d["sensor"] = dict(d["sensor"], type="thinlens", aperture_radius=0.05, focus_distance=4.5)
+    lens = mi.load_dict(d)
+    integ = mi.load_dict({"type": "sgreflect", "direct": False})
+    with _sgreflect_log() as records:
+        for _ in range(2):
+            img = render(lens, integ, spp=1)
+    said = [r for r in records if "aperture" in r.getMessage() and r.levelno == logging.WARNING]
+    assert len(said) == 1 and np.isfinite(img).all() and img.sum() > 0
+    with _sgreflect_log() as records:
+        render(pinhole, {"type": "sgreflect", "direct": False}, spp=1)
+    assert not any("aperture" in r.getMessage() for r in records)
+
+
 def test_non_finite_indirect_light_is_reported_and_set_to_zero():
     """The indirect pass's last guard: a NaN or inf from the model is named in a warning, never
     written into the image (and the finite pixels are left alone)."""
