@@ -212,6 +212,8 @@ def facing_any_light(scene, tris, twosided, delta_facing=False):
     With `delta_facing`, a point that faces a delta light counts though the light gives it
     nothing (a spot's cone or a projector's frustum can fall between the four points).
     """
+    if not len(tris):
+        return np.zeros(0, bool)
     pts = np.concatenate([tris.centroids[:, None, :], 0.9 * tris.vertices + 0.1 * tris.centroids[:, None, :]], axis=1)
     n = tris.face_normals
     P, M = pts.reshape(-1, 3), np.repeat(n, 4, axis=0)

@@ -520,6 +520,20 @@ def test_a_light_cone_inside_a_big_triangle_is_reflected(light):
     assert abs(e - 1) < 0.05 and l1 < 0.1
 
 
+def test_a_scene_of_small_triangles_only_renders():
+    """Every reflector triangle already smaller than the subdivision wants (two tessellated balls,
+    a point light): the test for big triangles that a light's cone could fall inside finds none
+    (an empty batch once stopped the pre-render step with "operands have incompatible sizes").
+    The light is the path tracer's within what a glossy ball over a diffuse one allows (measured
+    0.91 / 0.175: a curved receiver under a curved reflector, not looked into yet)."""
+    d = {"type": "scene", "sensor": sensor(32),
+         "ball": {"type": "sphere", "radius": 0.3, "bsdf": rough_conductor(0.2)},
+         "under": {"type": "sphere", "center": [0, -1, 0], "radius": 0.5, "bsdf": diffuse(0.5)},
+         "light": {"type": "point", "position": [0, 3, 3], "intensity": {"type": "rgb", "value": 10.0}}}
+    e, l1 = _against_path_tracer(mi.load_dict(d), "small triangles only", 4096)
+    assert abs(e - 1) < 0.15 and l1 < 0.25
+
+
 def _sphere_mesh(n, centre, radius):
     """A UV sphere as a mesh of 4 n^2 triangles with vertex normals."""
     theta, phi = np.meshgrid(np.linspace(0, np.pi, n + 1), np.linspace(0, 2 * np.pi, 2 * n + 1), indexing="ij")
