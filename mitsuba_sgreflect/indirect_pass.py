@@ -97,32 +97,30 @@ def _shade(shade_fn, sensor, px, py, size, cuts=None, texture=None):
 
 
 def _surfaces(surface_fn, sensor, px, py, size):
-    """(shape id (n,), normal (n, 3), position (n, 3)) of the first hits through film positions (px, py)."""
+    """(shape id (n,), normal (n, 3), position (n, 3), and any further 3-vectors surface_fn gives,
+    each (n, 3)) of the first hits through film positions (px, py)."""
     ray, _ = _rays(sensor, px, py, size)
-    sid, n, p = surface_fn(ray)
-    dr.eval(sid, n, p)
-    return (np.asarray(sid.numpy()),
-            *(np.asarray(v.numpy(), np.float64).reshape(3, -1).T for v in (n, p)))
+    sid, *vectors = surface_fn(ray)
+    dr.eval(sid, *vectors)
+    return (np.asarray(sid.numpy()), *(np.asarray(v.numpy(), np.float64).reshape(3, -1).T for v in vectors))
 
 
-def pixel_textures(texture_fn, surface_fn, sensor, sid, n, p):
+def pixel_textures(texture_fn, sensor, sid, n, p):
     """(h w, 6): the texture factors (diffuse, specular; ``one_bounce.receiver_texture``) of each
     pixel centre's receiver averaged over the centre and a TEXTURE_PER_AXIS^2 grid of sub-samples
     over the pixel, those on the centre's piece of surface (``cut_points.same_surface``): the
     box-filtered colour of a pixel shaded once at its centre (a checker's edge across it).
-    texture_fn(ray) -> (Color3f, Color3f); sid, n, p: the centres' first hits (h w,), (h w, 3)."""
+    texture_fn(ray) -> (shape id, normal, position, Color3f, Color3f) of the first hits, one ray
+    cast; sid, n, p: the centres' first hits (h w,), (h w, 3)."""
     w, h = (int(v) for v in sensor.film().crop_size())
     y, x = (a.ravel() for a in np.mgrid[0:h, 0:w])
     g = (np.arange(TEXTURE_PER_AXIS) + 0.5) / TEXTURE_PER_AXIS
     oy, ox = (np.concatenate([[0.5], a.ravel()]) for a in np.meshgrid(g, g, indexing='ij'))
     total, weight = np.zeros((h * w, 6)), np.zeros(h * w)
     for dx, dy in zip(ox, oy):
-        ray, _ = _rays(sensor, x + dx, y + dy, (w, h))
-        d, s = texture_fn(ray)
-        factors = np.concatenate([np.asarray(c.numpy(), np.float64).reshape(3, -1).T for c in (d, s)], axis=1)
-        s_sid, s_n, s_p = _surfaces(surface_fn, sensor, x + dx, y + dy, (w, h))
+        s_sid, s_n, s_p, d, s = _surfaces(texture_fn, sensor, x + dx, y + dy, (w, h))
         on = cut_points.same_surface(s_sid, s_n, s_p, sid, n, p, CREASE_COS) | ((dx == 0.5) & (dy == 0.5))
-        total[on] += factors[on]
+        total[on] += np.concatenate([d, s], axis=1)[on]
         weight += on
     return total / np.maximum(weight, 1.0)[:, None]
 
@@ -168,14 +166,14 @@ def render(shade_fn, surface_fn, sensor, edge_spp, shared=None, texture_fn=None)
     surface_fn(ray) -> (UInt32 shape id, Vector3f normal, Point3f position) of the first hits
     (0xFFFFFFFF, zeros where a ray hits nothing). shared: None, or a ``SharedCutPass`` that
     selects cuts only at cut points and merges them at the pixels between (``cut_points``).
-    texture_fn: None (no textured receiver), or texture_fn(ray) -> the factors on the colours of
-    the rays' first hits (``one_bounce.receiver_texture``): the pixel centres are then shaded
-    with them averaged over each pixel (``pixel_textures``).
+    texture_fn: None (no textured receiver), or texture_fn(ray) -> surface_fn's values and the
+    factors on the colours of the rays' first hits (``one_bounce.receiver_texture``): the pixel
+    centres are then shaded with them averaged over each pixel (``pixel_textures``).
     """
     w, h = (int(v) for v in sensor.film().crop_size())
     y, x = (a.ravel() for a in np.mgrid[0:h, 0:w])
     sid, n, p = _surfaces(surface_fn, sensor, x + 0.5, y + 0.5, (w, h))
-    tex = None if texture_fn is None else pixel_textures(texture_fn, surface_fn, sensor, sid, n, p)
+    tex = None if texture_fn is None else pixel_textures(texture_fn, sensor, sid, n, p)
     if shared is None or min(w, h) < 2:       # a grid needs two cut points per axis
         L = _shade(shade_fn, sensor, x + 0.5, y + 0.5, (w, h), texture=tex)
     else:

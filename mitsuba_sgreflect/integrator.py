@@ -73,6 +73,13 @@ def scene_fingerprint(scene):
     return hash(tuple(items))
 
 
+def _hit(si):
+    """Shape id (0xFFFFFFFF: none), normal and position of the surface interactions si."""
+    valid = si.is_valid()
+    return (dr.select(valid, dr.reinterpret_array(mi.UInt32, si.shape), 0xFFFFFFFF),
+            dr.select(valid, si.n, 0.0), dr.select(valid, si.p, 0.0))
+
+
 def make_integrator_class():
     """The integrator class for the current variant (mi.SamplingIntegrator differs per variant)."""
 
@@ -261,16 +268,14 @@ def make_integrator_class():
         @staticmethod
         def _surface(scene, ray):
             """Shape id (0xFFFFFFFF: none), normal and position of each ray's first hit."""
-            si = scene.ray_intersect(ray)
-            valid = si.is_valid()
-            return (dr.select(valid, dr.reinterpret_array(mi.UInt32, si.shape), 0xFFFFFFFF),
-                    dr.select(valid, si.n, 0.0), dr.select(valid, si.p, 0.0))
+            return _hit(scene.ray_intersect(ray))
 
         def _texture(self, scene, ray):
-            """The factors (Color3f, Color3f) on the colours of each ray's first hit where its
-            reflectance is a texture (``one_bounce.receiver_texture``)."""
+            """Shape id, normal and position of each ray's first hit (as ``_surface``), and the
+            factors (Color3f, Color3f) on its colours where its reflectance is a texture
+            (``one_bounce.receiver_texture``)."""
             si = scene.ray_intersect(ray)
-            return one_bounce.receiver_texture(si, self.data.buffers, si.is_valid())
+            return (*_hit(si), *one_bounce.receiver_texture(si, self.data.buffers, si.is_valid()))
 
         def _shade_indirect(self, scene, ray, active=True, cuts=None, texture=None):
             """Indirect radiance, shape id, normal, validity of the first hit of each ray, and the

@@ -84,6 +84,11 @@ def _uv_grid_si():
     return si
 
 
+def _mean_note(name):
+    """The note of a textured parameter ``name`` replaced by its uv mean."""
+    return f"textured {name} replaced by its mean"
+
+
 def _texture_mean(bsdf, name, default, notes, channels=3):
     """Mean of the texture attribute ``name`` over uv (or ``default`` if there is none).
 
@@ -100,7 +105,7 @@ def _texture_mean(bsdf, name, default, notes, channels=3):
     except Exception:  # a plain float parameter, or a texture that cannot be evaluated here
         return np.broadcast_to(np.asarray(default, dtype=np.float64), (channels,)).copy()
     if np.ptp(vals, axis=1).max() > 1e-6:
-        notes.append(f"textured {name} replaced by its mean")
+        notes.append(_mean_note(name))
     return vals.mean(axis=1)
 
 
@@ -126,7 +131,7 @@ def _add_textures(mat, bsdf, notes):
         mat.specular_texture = _texture_inverse_mean(lambda si: bsdf.eval_attribute("specular_reflectance", si))
     handled = ((["reflectance", "diffuse_reflectance", "base_color"] if mat.diffuse_texture.any() else [])
                + (["specular_reflectance"] if mat.specular_texture.any() else []))
-    notes[:] = [n for n in notes if n not in {f"textured {name} replaced by its mean" for name in handled}]
+    notes[:] = [n for n in notes if n not in {_mean_note(name) for name in handled}]
 
 
 def texture_scale(si, diffuse_texture, specular_texture, active):
@@ -275,7 +280,7 @@ def _principled(bsdf, notes):
     sq = np.sqrt(np.clip(f0, 0.0, 0.9999))
     eta_equiv = (1.0 + sq) / (1.0 - sq)
     diffuse = base * (1.0 - metallic) * (1.0 - spec_trans)
-    if (metallic > 0.0 or spec_tint > 0.0) and any(n == "textured base_color replaced by its mean" for n in notes):
+    if (metallic > 0.0 or spec_tint > 0.0) and _mean_note("base_color") in notes:
         notes.append("textured base_color's tint of the specular lobe replaced by its mean")
     return _material(diffuse, 1.0, roughness ** 2, "ggx", eta_equiv, 0.0)
 

@@ -307,9 +307,7 @@ def _triangle_textures(scene, shapes, tris, tri_mat, tri_group, table):
         return scales
     bary = geometry.stratified_barycentrics(TEXTURE_POINTS)
     points = _pulled_in(tris.select(idx), np.einsum('sk,nkj->nsj', bary, tris.vertices[idx])).reshape(-1, 3)
-    V = tris.vertices[idx]
-    edge = np.linalg.norm(V - np.roll(V, 1, axis=1), axis=2).max(axis=1)
-    lift = np.repeat(TEXTURE_LIFT * edge + 1e-6 * _scene_diagonal(scene), len(bary))
+    lift = np.repeat(TEXTURE_LIFT * tris.max_edge[idx] + 1e-6 * _scene_diagonal(scene), len(bary))
     normal = np.repeat(tris.face_normals[idx], len(bary), axis=0)
     shape_ids = np.array([int(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(p.shape))[0]) for p in shapes])
     want = mi.UInt32(shape_ids[np.repeat(tri_group[idx], len(bary))].astype(np.uint32))
@@ -450,8 +448,9 @@ def _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warne
         return target
 
     big = tris.max_edge > target_for(ratio)(tris, np.arange(len(tris)))
-    kept = lights.facing_any_light(scene, tris, twosided)
-    kept[big] |= lights.facing_any_light(scene, tris.select(big), twosided[big], delta_facing=True)
+    kept = np.zeros(len(tris), bool)             # (delta_facing keeps whatever the plain test keeps)
+    kept[~big] = lights.facing_any_light(scene, tris.select(~big), twosided[~big])
+    kept[big] = lights.facing_any_light(scene, tris.select(big), twosided[big], delta_facing=True)
     lit = np.nonzero(kept)[0]
     out, src, capped = geometry.subdivide(tris.select(kept), target_for(ratio[kept]),
                                           _budget(settings, LIGHT_SUBDIVISION_SHARE, len(lit)))
@@ -517,7 +516,8 @@ def _subdivide(scene, tris, tri_mat, table, emitters, settings, warned):
     Without light visibility there are no shadow boundaries to split along. Returns the
     triangles and the index of the input triangle each comes from."""
     tris, src = _subdivide_for_lights(scene, tris, tri_mat, table, emitters, settings, warned)
-    budget = lambda share: _budget(settings, share, len(np.unique(src)))    # the lit input triangles and more
+    lit = len(np.unique(src))                    # the lit input triangles
+    budget = lambda share: _budget(settings, share, lit)
     size, step1 = tris.max_edge, np.arange(len(tris))
     shadows = settings.light_visibility != 'none'
     if shadows:
