@@ -112,6 +112,12 @@ def _levels_refined(err, scale, cut_error, power):
     return q
 
 
+def _threshold(level, cut_error, power):
+    """The threshold factor (of the receiver's estimate) at which level `level` (UInt32) refines a
+    node (``_levels_refined``): cut_error at level 0, 2^level power above."""
+    return dr.select(level == 0, cut_error, power * dr.exp2(mi.Float(level)))
+
+
 def _grid_power(cut_error):
     """The largest power of two at most cut_error (0 for 0): the base of ``_levels_refined``'s grid."""
     return dr.exp2(dr.floor(dr.log2(cut_error)))
@@ -432,24 +438,27 @@ class CutRecord:
 
     Lane k writes its visited elements to ids[k cap : k cap + size[k]] (at most cap of them), each
     with the levels (``LEVELS``) whose cut holds it, lo | hi << 8 for levels lo .. hi - 1, in
-    `levels`; `level` is the level the lane's image took."""
+    `levels`; `level` is the level the lane's image took, `scale` the estimate its thresholds
+    were taken against at the end (its light, mean over RGB, plus its direct light, at least
+    the dark floor)."""
     ids: mi.UInt32
     levels: mi.UInt32
     size: mi.UInt32
     level: mi.UInt32
+    scale: mi.Float
     cap: int
 
     @classmethod
     def empty(cls, lanes, cap):
         return cls(dr.zeros(mi.UInt32, lanes * cap), dr.zeros(mi.UInt32, lanes * cap), dr.zeros(mi.UInt32, lanes),
-                   dr.zeros(mi.UInt32, lanes), cap)
+                   dr.zeros(mi.UInt32, lanes), dr.zeros(mi.Float, lanes), cap)
 
     def selected(self):
-        """(ids (lanes, width) uint32, counts (lanes,), lost): each lane's cut, its first counts[k]
-        entries (in traversal order; then padding, as wide as the largest cut). A lane that
-        visited more than cap elements lost some and gets no cut (count 0); `lost` is how many
-        did."""
-        dr.eval(self.ids, self.levels, self.size, self.level)
+        """(ids (lanes, width) uint32, counts (lanes,), levels (lanes,), scales (lanes,), lost):
+        each lane's cut, its first counts[k] entries (in traversal order; then padding, as wide
+        as the largest cut), the level it took and its estimate. A lane that visited more than
+        cap elements lost some and gets no cut (count 0); `lost` is how many did."""
+        dr.eval(self.ids, self.levels, self.size, self.level, self.scale)
         ids = self.ids.numpy().reshape(-1, self.cap)
         levels = self.levels.numpy().reshape(-1, self.cap)
         size, level = self.size.numpy(), self.level.numpy()[:, None]
@@ -460,7 +469,7 @@ class CutRecord:
         rows, cols = np.nonzero(keep)
         out = np.zeros((len(size), max(1, counts.max(initial=0))), np.uint32)
         out[rows, np.cumsum(keep, axis=1, dtype=np.int32)[rows, cols] - 1] = ids[rows, cols]
-        return out, counts, int(overflowed.sum())
+        return out, counts, level[:, 0].astype(np.uint32), self.scale.numpy(), int(overflowed.sum())
 
 
 def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, visibility, direct, record=None):
@@ -616,6 +625,7 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
     if record is not None:
         dr.scatter(record.size, mi.UInt32(written), lane, active)
         dr.scatter(record.level, cur, lane, active)
+        dr.scatter(record.scale, dr.maximum(_mean(L + _pick(Ls, cur)) + direct, dark), lane, active)
     return L + _pick(Ls, cur), _pick(counts, cur)
 
 
@@ -624,25 +634,54 @@ class SharedCuts:
     """Cuts selected at other receivers (the cut points of ``cut_points``), merged per lane.
 
     ids: cut point k's elements at ids[k cap : k cap + size[k]], sorted by their first leaf
-    position (``tree.leaf_spans``); rows: three UInt32 per lane, the cut points it merges."""
+    position (``tree.leaf_spans``); size: their counts; level and scale: the level (``LEVELS``)
+    each cut point's image took and the estimate its thresholds were taken against
+    (``CutRecord``); rows: three UInt32 per lane, the cut points it merges."""
     ids: mi.UInt32
     size: mi.UInt32
+    level: mi.UInt32
+    scale: mi.Float
     cap: int
     rows: list
 
 
-def merged_cut_radiance(scene, si, data, rec, L, leaf, active, visibility, shared):
+#: A merged cut refines, at its own receiver, a node whose error bound exceeds this many times
+#: the threshold of the coarsest level its three cut points took (``merged_cut_radiance``). 64
+#: (six levels) catches the merges that go wrong and few others: at 24 x 24 a Beckmann floor
+#: under a panel standing on it, whose mirror image moves several pixels between cut points,
+#: has its bad merges at 1e2 - 1e5 thresholds (rel L1 against the path tracer 0.074 unrefined,
+#: 0.053 at 64, 0.051 at 4 = a cut of its own per pixel), while the glossy ring's near field,
+#: whose bounds are loose where its estimates are good, refines at 4 in 24 % of its merged
+#: pixels (11 % more elements evaluated), at 64 in 11 % (2.5 % more).
+MERGE_SLACK = 64.0
+
+
+def merged_cut_radiance(scene, si, data, rec, L, leaf, active, visibility, shared, cut_error, max_cut):
     """Add to L the light of the finest common refinement of three cuts, evaluated at each lane's
-    own receiver. Returns (L, elements evaluated).
+    own receiver and refined where it is too coarse for it. Returns (L, elements evaluated).
 
     Each cut partitions the trees' leaf positions into intervals (one per element). Walking the
     three sorted lists together, the three current elements all hold the next position and are
     nested (they lie on one path of the tree): the smallest of them is the next piece of the
     common refinement, and every list whose current element ends where it ends moves on. A node
-    any of the three cuts refines is thus refined here too."""
+    any of the three cuts refines is thus refined here too.
+
+    The three cuts were selected at other receivers: where a glossy receiver's lobe falls on a
+    part of the reflector that the corners' lobes missed, its own cut would refine there what
+    none of the three needed. So a node of the merge whose error bound at this receiver exceeds
+    MERGE_SLACK times the threshold of the coarsest level the three took (``_threshold``, against
+    the mean of their estimates, ``CutRecord.scale``) is replaced by its subtree, traversed depth
+    first (down to the left child, on to the right sibling, up by parent pointers) and refined
+    until every node holds that bound; at most max_cut elements more per receiver."""
     b = data.buffers
+    N = data.n_triangles
     begin = [r * shared.cap for r in shared.rows]
     end = [p + dr.gather(mi.UInt32, shared.size, r, active) for p, r in zip(begin, shared.rows)]
+    level = dr.maximum(dr.maximum(*(dr.gather(mi.UInt32, shared.level, r, active) for r in shared.rows[:2])),
+                       dr.gather(mi.UInt32, shared.level, shared.rows[2], active))
+    scale = sum(dr.gather(mi.Float, shared.scale, r, active) for r in shared.rows) * (1.0 / 3.0)
+    threshold = _threshold(level, cut_error, _grid_power(cut_error)) * scale
+    node = lambda name, e, act: dr.gather(mi.UInt32, b[name], e - N, act)
 
     def current(ptr, k, act):
         """(element, its first and last leaf position) at list k's position ptr."""
@@ -650,23 +689,45 @@ def merged_cut_radiance(scene, si, data, rec, L, leaf, active, visibility, share
         e = dr.gather(mi.UInt32, shared.ids, ptr, on)
         return e, dr.gather(mi.UInt32, b['elem_first_leaf'], e, on), dr.gather(mi.UInt32, b['elem_last_leaf'], e, on)
 
-    def body(ptr, e, first, last, L, count):
+    def body(ptr, e, first, last, L, count, cur, par, top, sub, extra):
+        # cur: the element evaluated now; inside the subtree of a refined merged element top
+        # (sub), par is its parent, and extra counts the elements evaluated there
         span = [lk - fk for fk, lk in zip(first, last)]
         pick_0 = (span[0] <= span[1]) & (span[0] <= span[2])
         pick_1 = ~pick_0 & (span[1] <= span[2])
         pick = dr.select(pick_0, e[0], dr.select(pick_1, e[1], e[2]))
         pick_last = dr.select(pick_0, last[0], dr.select(pick_1, last[1], last[2]))
-        v, _ = _element(scene, si, data, rec, pick, active, leaf, visibility, mi.Bool(False))
+        cur, top = dr.select(sub, cur, pick), dr.select(sub, top, pick)
+        v, err = _element(scene, si, data, rec, cur, active, leaf, visibility, mi.Bool(False))
+        extra += dr.select(sub, 1.0, 0.0)
+        refine = active & (cur >= N) & (err > MERGE_SLACK * threshold) & (extra + 2.0 <= max_cut)
+        L += dr.select(refine, 0.0, v)
+        # down to the left child of a refined node; from an accepted one inside a refined merged
+        # element on to the next: its right sibling, or up to where there is one
+        par = dr.select(refine, cur, par)
+        cur = dr.select(refine, node('node_left', cur, active & refine), cur)
+        up = active & sub & ~refine
+
+        def climb(cur, par):
+            return par, node('node_parent', par, up)
+        cur, par = dr.while_loop((cur, par), lambda cur, par: up & (cur != top) &
+                                 (cur == node('node_right', par, up & (cur != top))), climb,
+                                 label='sgreflect_merged_refine_climb')
+        finished = up & (cur == top)
+        cur = dr.select(up & ~finished, node('node_right', par, up & ~finished), cur)
+        sub = refine | (sub & ~finished)
         ptr, e, first, last = list(ptr), list(e), list(first), list(last)
         for k in range(3):
-            move = last[k] == pick_last
+            move = ~sub & (last[k] == pick_last)
             ptr[k] = dr.select(move, ptr[k] + 1, ptr[k])
             nxt = current(ptr[k], k, active & move)
             e[k], first[k], last[k] = (dr.select(move, a, c) for a, c in zip(nxt, (e[k], first[k], last[k])))
-        return ptr, e, first, last, L + v, count + 1.0
+        return ptr, e, first, last, L, count + 1.0, cur, par, top, sub, extra
 
     heads = [current(begin[k], k, active) for k in range(3)]
-    state = (begin, *[[h[i] for h in heads] for i in range(3)], L, mi.Float(0.0))
+    zero = mi.UInt32(0)
+    state = (begin, *[[h[i] for h in heads] for i in range(3)], L, mi.Float(0.0), zero, zero, zero, mi.Bool(False),
+             mi.Float(0.0))
     going = lambda ptr, *rest: active & (ptr[0] < end[0]) & (ptr[1] < end[1]) & (ptr[2] < end[2])
-    _, _, _, _, L, count = dr.while_loop(state, going, body, label='sgreflect_merged_cut')
+    _, _, _, _, L, count, *_ = dr.while_loop(state, going, body, label='sgreflect_merged_cut')
     return L, count

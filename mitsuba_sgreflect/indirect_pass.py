@@ -324,6 +324,18 @@ def _edge_samples(shade_fn, surface_fn, sensor, centres, edge, k, shared=None):
 
 
 @dataclass
+class SelectedCuts:
+    """Cuts selected at n receivers (``SharedCutPass._select``): ids (n, width), sorted by leaf
+    position (``cut_points.sort_by_leaf``); counts (n,) (0: the cut visited more than its
+    record's capacity and is lost, or there is no receiver); levels (n,), the levels they took
+    (``cut.CutRecord``) and scales (n,), the estimates their thresholds were taken against."""
+    ids: np.ndarray
+    counts: np.ndarray
+    levels: np.ndarray
+    scales: np.ndarray
+
+
+@dataclass
 class SharedCutPass:
     """Pixel centres shaded with cuts selected every ``spacing`` pixels (``cut_points``).
 
@@ -346,15 +358,15 @@ class SharedCutPass:
         # The cut points select their cuts and keep them.
         gx, gy = grid.points()
         g = gy * w + gx
-        img[g], ids, counts = self._select(shade_fn, sensor, gx + 0.5, gy + 0.5, size, rows(g))
+        img[g], cuts = self._select(shade_fn, sensor, gx + 0.5, gy + 0.5, size, rows(g))
 
         # The other pixels: merged corner cuts where the three corners agree, else their own.
         rest = np.nonzero(~grid.is_point(w, h).ravel())[0]
         corners = grid.corners(x[rest], y[rest])
         share = cut_points.usable(corners, sid[rest], n[rest], p[rest], sid[g], n[g], p[g], CREASE_COS)
-        share &= (counts[corners] > 0).all(axis=1)      # a corner facing away from the camera has no cut
+        share &= (cuts.counts[corners] > 0).all(axis=1)     # a corner facing away from the camera has no cut
         q = rest[share]
-        img[q] = self._merge(shade_fn, sensor, x[q] + 0.5, y[q] + 0.5, size, ids, counts, corners[share], rows(q))
+        img[q] = self._merge(shade_fn, sensor, x[q] + 0.5, y[q] + 0.5, size, cuts, corners[share], rows(q))
         own = rest[~share]
         if len(own):
             img[own] = _shade(shade_fn, sensor, x[own] + 0.5, y[own] + 0.5, size, texture=rows(own))
@@ -376,7 +388,7 @@ class SharedCutPass:
         big = count > R
         reps = order[start[big, None] + np.round(np.linspace(0.0, 1.0, R)[None, :] * (count[big, None] - 1))
                      .astype(np.int64)].ravel()
-        light[reps], ids, counts = self._select(shade_fn, sensor, px[reps], py[reps], size)
+        light[reps], cuts = self._select(shade_fn, sensor, px[reps], py[reps], size)
         block = np.full(len(count), -1)
         block[big] = np.arange(big.sum())           # a big group's representatives: reps[R b : R b + R]
         rows = block[of][:, None] * R + np.arange(R)[None, :]
@@ -384,8 +396,8 @@ class SharedCutPass:
         is_rep[reps] = True
         c = np.nonzero(~is_rep & (block[of] >= 0))[0]
         ok = cut_points.usable(rows[c], sid[c], n[c], p[c], sid[reps], n[reps], p[reps], BORROW_COS)
-        q = c[ok & (counts[rows[c]] > 0).all(axis=1)]
-        light[q] = self._merge(shade_fn, sensor, px[q], py[q], size, ids, counts, rows[q])
+        q = c[ok & (cuts.counts[rows[c]] > 0).all(axis=1)]
+        light[q] = self._merge(shade_fn, sensor, px[q], py[q], size, cuts, rows[q])
         own = np.setdiff1d(np.nonzero(~is_rep)[0], q)
         if len(own):
             light[own] = _shade(shade_fn, sensor, px[own], py[own], size)
@@ -394,9 +406,7 @@ class SharedCutPass:
     def _select(self, shade_fn, sensor, px, py, size, texture=None):
         """Light (n, 3) at film positions (px, py) (receivers' texture factors `texture`, see
         ``_shade``), each receiver selecting its own cut and
-        keeping it, RECORD_ENTRIES record entries at a time, and the cuts: ids (n, width),
-        sorted by leaf position (``cut_points.sort_by_leaf``), and counts (n,) (0: the cut
-        visited more than cap elements and is lost, or there is no receiver)."""
+        keeping it, RECORD_ENTRIES record entries at a time, and their ``SelectedCuts``."""
         chunk = max(1, RECORD_ENTRIES // self.cap)
         light, parts = np.zeros((len(px), 3)), []
         for k in range(0, len(px), chunk):
@@ -405,29 +415,32 @@ class SharedCutPass:
             light[c] = _shade(shade_fn, sensor, px[c], py[c], size, record, None if texture is None else texture[c])
             parts.append(record.selected())
         if not parts:
-            return light, np.zeros((0, 1), np.uint32), np.zeros(0, np.int64)
+            return light, SelectedCuts(np.zeros((0, 1), np.uint32), np.zeros(0, np.int64), np.zeros(0, np.uint32),
+                                       np.zeros(0))
         width = max(p[0].shape[1] for p in parts)
         ids = np.concatenate([np.pad(p[0], ((0, 0), (0, width - p[0].shape[1]))) for p in parts])
-        counts = np.concatenate([p[1] for p in parts])
-        lost = sum(p[2] for p in parts)
+        counts, levels, scales = (np.concatenate([p[k] for p in parts]) for k in (1, 2, 3))
+        lost = sum(p[4] for p in parts)
         if lost:
             log.info("sgreflect: %d of %d receivers whose cuts others share visited more than %d elements; the "
                      "receivers that would share them select their own", lost, len(px), self.cap)
-        return light, cut_points.sort_by_leaf(ids, counts, self.leaf_first), counts
+        return light, SelectedCuts(cut_points.sort_by_leaf(ids, counts, self.leaf_first), counts, levels, scales)
 
     @staticmethod
-    def _merge(shade_fn, sensor, px, py, size, ids, counts, rows, texture=None):
+    def _merge(shade_fn, sensor, px, py, size, cuts, rows, texture=None):
         """Light (n, 3) at film positions (px, py) (texture: see ``_shade``), each receiver
         evaluating the finest common refinement of the three cuts rows (n, 3) of ``_select``'s
-        ids and counts."""
+        ``SelectedCuts``, refined where it is too coarse for it (``cut.merged_cut_radiance``)."""
         light = np.zeros((len(px), 3))
         if len(px):
             # lanes in order of their largest cut: the merge loop runs as long as the longest lane
             # of each SIMD packet, so lanes of like length share packets
-            order = np.argsort(counts[rows].max(axis=1), kind='stable')
+            order = np.argsort(cuts.counts[rows].max(axis=1), kind='stable')
             mine = rows[order]
-            shared = cut.SharedCuts(to_device(mi.UInt32, ids, np.uint32), to_device(mi.UInt32, counts, np.uint32),
-                                    ids.shape[1], [to_device(mi.UInt32, mine[:, k], np.uint32) for k in range(3)])
+            shared = cut.SharedCuts(*(to_device(T, a, t) for T, a, t in (
+                (mi.UInt32, cuts.ids, np.uint32), (mi.UInt32, cuts.counts, np.uint32),
+                (mi.UInt32, cuts.levels, np.uint32), (mi.Float, cuts.scales, np.float32))), cuts.ids.shape[1],
+                                    [to_device(mi.UInt32, mine[:, k], np.uint32) for k in range(3)])
             light[order] = _shade(shade_fn, sensor, px[order], py[order], size, shared,
                                   None if texture is None else texture[order])
         return light

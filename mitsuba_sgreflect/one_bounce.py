@@ -485,7 +485,8 @@ def indirect(scene, si, data, rec, active, pieces, visibility, cut_error, max_cu
     """One-bounce radiance at the receivers (Color3f) and the number of elements evaluated per
     receiver (Float): every loose triangle exactly, then through each reflector tree a cut of
     the receiver's own (``cut.tree_radiance``; ``cuts`` may be a ``cut.CutRecord`` to keep it)
-    or, with ``cuts`` a ``cut.SharedCuts``, the merge of three cuts selected elsewhere.
+    or, with ``cuts`` a ``cut.SharedCuts``, the merge of three cuts selected elsewhere, refined
+    where it is too coarse for the receiver (``cut.merged_cut_radiance``).
     with_direct: the image holds the direct light too, so the cut's threshold is taken against
     the receiver's direct light (``direct_estimate``) plus its one-bounce light."""
     def leaf(t, act):       # a function of its own in the kernel (``kernel_function``)
@@ -500,7 +501,8 @@ def indirect(scene, si, data, rec, active, pieces, visibility, cut_error, max_cu
     count = dr.select(active, mi.Float(data.n_loose), 0.0)
     if data.n_roots:
         if isinstance(cuts, cut.SharedCuts):
-            L, size = cut.merged_cut_radiance(scene, si, data, rec, L, leaf, active, visibility, cuts)
+            L, size = cut.merged_cut_radiance(scene, si, data, rec, L, leaf, active, visibility, cuts, cut_error,
+                                              max_cut)
         else:
             direct = direct_estimate.direct_light(scene, si, active) if with_direct else mi.Float(0.0)
             L, size = cut.tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, visibility,

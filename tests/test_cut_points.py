@@ -59,10 +59,11 @@ def test_leaf_spans_number_each_nodes_members_contiguously():
         assert np.array_equal(first[ids[1:]], last[ids[:-1]] + 1)
 
 
-def test_merge_is_the_finest_common_refinement():
+def test_merge_is_the_finest_common_refinement(monkeypatch):
     """Record the cuts of 12x12 pixel centres; merge each pixel's with two others' on the device and
-    compare with a numpy merge (per leaf position the smallest element holding it): the number of
-    elements matches, and a cut merged with itself gives the pixel's own light exactly."""
+    compare with a numpy merge (per leaf position the smallest element holding it): with the
+    refinement of too coarse merges off, the number of elements matches; with it on, a merge
+    evaluates at least as many; and a cut merged with itself gives the pixel's own light exactly."""
     sc = _ball_scene(12)
     integ = mi.load_dict({"type": "sgreflect", "direct": False})
     integ.prepare(sc)
@@ -72,14 +73,15 @@ def test_merge_is_the_finest_common_refinement():
     record = cut.CutRecord.empty(n, cut.record_capacity(1000, data.n_roots))
     own, _, _, valid, own_size = integ._shade_indirect(sc, ray, cuts=record)
     dr.eval(own, own_size)
-    ids, size, _ = record.selected()
+    ids, size, levels, scales, _ = record.selected()
     valid = np.asarray(valid.numpy())
     assert np.array_equal(size[valid], np.asarray(own_size.numpy(), np.int64)[valid])
     ids = cut_points.sort_by_leaf(ids, size, data.leaf_first)
     first, last = data.leaf_first, np.asarray(data.buffers["elem_last_leaf"].numpy(), np.int64)
 
     def shade(rows):
-        shared = cut.SharedCuts(to_device(mi.UInt32, ids, np.uint32), to_device(mi.UInt32, size, np.uint32), ids.shape[1],
+        shared = cut.SharedCuts(to_device(mi.UInt32, ids, np.uint32), to_device(mi.UInt32, size, np.uint32),
+                                to_device(mi.UInt32, levels, np.uint32), to_device(mi.Float, scales), ids.shape[1],
                                 [to_device(mi.UInt32, r, np.uint32) for r in rows])
         L, _, _, _, count = integ._shade_indirect(sc, ray, cuts=shared)
         return np.asarray(L.numpy()).reshape(3, -1).T, np.asarray(count.numpy())
@@ -91,6 +93,8 @@ def test_merge_is_the_finest_common_refinement():
     rng = np.random.default_rng(2)
     cut_rows = np.nonzero(size > 0)[0]
     others = [rng.choice(cut_rows, n), rng.choice(cut_rows, n)]
+    L_refined, count_refined = shade([me] + others)
+    monkeypatch.setattr(cut, "MERGE_SLACK", float("inf"))
     L_mix, count = shade([me] + others)
     n_loose = data.stats["loose_triangles"]
     positions = last[data.buffers["roots"].numpy()].max() + 1
@@ -103,6 +107,7 @@ def test_merge_is_the_finest_common_refinement():
                 finest[span] = np.where(better, e, finest[span])
         assert count[k] == n_loose + len(np.unique(finest)), k
     assert np.isfinite(L_mix).all() and (L_mix >= 0).all()
+    assert np.all(count_refined >= count) and np.isfinite(L_refined).all() and (L_refined >= 0).all()
 
 
 @pytest.mark.parametrize("max_cut", [8, 40])
@@ -118,7 +123,7 @@ def test_a_cut_the_budget_binds_covers_every_leaf_once_within_the_budget(max_cut
     ray, _ = indirect_pass._rays(sc.sensors()[0], x + 0.5, y + 0.5, (8, 8))
     record = cut.CutRecord.empty(n, cut.record_capacity(max_cut, data.n_roots))
     _, _, _, valid, own_size = integ._shade_indirect(sc, ray, cuts=record)
-    ids, size, _ = record.selected()
+    ids, size, *_ = record.selected()
     valid = np.asarray(valid.numpy()) & (size > 0)
     assert valid.sum() > n // 4 and (record.level.numpy()[valid] > 0).mean() > 0.5
     assert np.array_equal(size[valid], np.asarray(own_size.numpy(), np.int64)[valid] - data.stats["loose_triangles"])
@@ -142,12 +147,10 @@ def ball():
 
 @pytest.mark.parametrize("spacing", [4, 8])
 def test_shared_cuts_agree_with_brute_force(ball, spacing):
-    """Cuts every 4 or 8 pixels, merged between: within 2 x cut_error of brute force (rel L1);
-    at the default 4 also no further from it than per-pixel cuts allow (1.5 x their error +
-    0.2 %). At 8 on this 32 x 32 image the merge misses part of what the pixels between need
-    since the ball's split facets keep their bulge and reflect more near the floor (rel L1
-    0.0072 -> 0.0112, the default 0.0052 -> 0.0059): merged cuts do not check their own error
-    bounds yet (README, "configurations outside the shipped scenes")."""
+    """Cuts every 4 or 8 pixels, merged between (and refined where too coarse): within 2 x
+    cut_error of brute force (rel L1) and no further from it than per-pixel cuts allow (1.5 x
+    their error + 0.2 %). Unrefined, at 8 on this 32 x 32 image the merge missed part of what the
+    pixels between need (rel L1 0.0112 against 0.0061 refined; at 4 0.0059 against 0.0046)."""
     sc, base, brute = ball
     own = render(sc, base, 1)
     shared = render(sc, {**base, "cut_spacing": spacing}, 1)
@@ -155,8 +158,27 @@ def test_shared_cuts_agree_with_brute_force(ball, spacing):
     print(f"cut_spacing {spacing}: rel L1 vs brute {l1:.4f} (per pixel {l1_own:.4f}), "
           f"energy {energy_ratio(shared, brute):.4f}")
     assert np.isfinite(shared).all() and (shared >= 0).all()
-    assert l1 < 2 * 0.01 and (spacing > 4 or l1 < 1.5 * l1_own + 0.002)
+    assert l1 < 2 * 0.01 and l1 < 1.5 * l1_own + 0.002
     assert abs(energy_ratio(shared, brute) - 1) < 0.02
+
+
+def test_merged_cuts_refine_where_they_are_too_coarse(monkeypatch):
+    """A Beckmann 0.15 floor under a diffuse panel standing on it, 24 x 24: the panel's mirror
+    image moves several pixels between cut points, so the corners' cuts refine the panel where
+    their lobes fall and not where the pixel's does. Refined where their nodes' bounds exceed
+    MERGE_SLACK thresholds, the merged cuts are within 1 % of brute force (measured 0.0076; a
+    cut per pixel 0.0025); unrefined they were 0.0324 from it, 4 x further than refined."""
+    from conftest import plane_and_panel, diffuse, rough_conductor
+    sc = mi.load_dict(plane_and_panel(diffuse([0.7, 0.7, 0.7]), res=24, floor=rough_conductor(0.15)))
+    base = {"type": "sgreflect", "direct": False}
+    brute = render(sc, {**base, "cut_error": 0.0}, 1)
+    shared = render(sc, base, 1)
+    monkeypatch.setattr(cut, "MERGE_SLACK", float("inf"))
+    unrefined = render(sc, base, 1)
+    l1, l1_plain = relative_l1(shared, brute), relative_l1(unrefined, brute)
+    print(f"merged cuts vs brute force: rel L1 {l1:.4f} refined, {l1_plain:.4f} unrefined")
+    assert np.isfinite(shared).all() and (shared >= 0).all()
+    assert l1 < 0.01 and l1_plain > 2 * l1
 
 
 def test_cut_spacing_is_checked():
@@ -207,11 +229,13 @@ def test_lone_receivers_merge_the_cuts_of_their_own_groups_representatives(monke
     piece of surface, and the rest (small groups, a representative on another surface) select
     their own."""
     monkeypatch.setattr(indirect_pass.SharedCutPass, "_select", lambda self, fn, sensor, px, py, size: (
-        np.zeros((len(px), 3)), np.arange(len(px), dtype=np.uint32)[:, None], np.ones(len(px), np.int64)))
+        np.zeros((len(px), 3)), indirect_pass.SelectedCuts(np.arange(len(px), dtype=np.uint32)[:, None],
+                                                           np.ones(len(px), np.int64), np.zeros(len(px), np.uint32),
+                                                           np.ones(len(px)))))
     used = {}
 
-    def merge(fn, sensor, px, py, size, ids, counts, rows):
-        used.update({int(x): sorted(int(v) for v in ids[r, 0]) for x, r in zip(px, rows)})
+    def merge(fn, sensor, px, py, size, cuts, rows):
+        used.update({int(x): sorted(int(v) for v in cuts.ids[r, 0]) for x, r in zip(px, rows)})
         return np.zeros((len(px), 3))
     monkeypatch.setattr(indirect_pass.SharedCutPass, "_merge", staticmethod(merge))
     own = []

@@ -123,7 +123,9 @@ def test_receivers_at_a_glossy_floors_foot_get_the_path_tracers_light(monkeypatc
     for the smooth factors is far off. The triangles there are subdivided toward the nearby
     glossy surface (scene_data._subdivide_near_glossy_partners). Measured in the band of pixels
     within two rows of the foot (energy / rel L1 against the path tracer): alpha 0.3 0.946 / 0.054
-    without, 0.980 / 0.027 with; alpha 0.5 0.943 / 0.058 and 0.987 / 0.016."""
+    without, 0.970 / 0.035 with (brute force 0.970 / 0.036: the 0.980 / 0.027 the shared cuts gave
+    before they were refined where too coarse was luck); alpha 0.5 0.943 / 0.058 and 0.985 /
+    0.017 (brute force 0.984 / 0.018)."""
     scene = _floor_before_wall(alpha)
     ref = indirect_reference(scene, spp=4096, passes=2)
     wall, floor = indirect_pass.shape_mask(scene, "wall"), indirect_pass.shape_mask(scene, "floor")
@@ -139,7 +141,7 @@ def test_receivers_at_a_glossy_floors_foot_get_the_path_tracers_light(monkeypatc
     print(f"the foot's {foot.sum()} pixels: energy {e:.3f}, rel L1 {l1:.3f}; not subdivided toward the "
           f"floor: energy {energy_ratio(coarse[foot], ref[foot]):.3f}, rel L1 {l1_coarse:.3f}")
     assert foot.sum() > 40
-    assert abs(e - 1) < 0.03 and l1 < 0.04
+    assert abs(e - 1) < 0.04 and l1 < 0.04
     assert l1 < 0.7 * l1_coarse
 
 
