@@ -109,7 +109,8 @@ class Receiver:
         product. The warp is exact only near the lobe's axis: seen low, a GGX 0.5 floor's lobes
         were 2-4x too dark 40-75 degrees of half vector off it."""
         c = self.lobe_correction if stretched else self.lobe_correction * self.lobe_iso
-        return lobe_shape_factor(w, self.lobe_axis, self.n, sharpness, self.lobe_stretch if stretched else None, c)
+        return lobe_shape_factor(w, self.lobe_axis, self.n, sharpness, self.lobe_stretch if stretched else None, c,
+                                 ~self.ggx)
 
 
 def receiver_texture(si, buffers, active):

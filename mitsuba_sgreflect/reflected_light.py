@@ -99,23 +99,32 @@ def outgoing_factor(cos_r, alpha, ggx):
 SHAPE_MIN, SHAPE_MAX = 0.1, 10.0
 
 
-def lobe_shape_factor(r, axis, normal, sharpness, stretch, correction):
+def lobe_shape_factor(r, axis, normal, sharpness, stretch, correction, beckmann):
     """The exact reflection of a point light's NDF lobe over the model's SG lobe, toward r.
 
     The model lobe (unit peak around `axis`, stretched by `stretch` (``sg.WarpStretch``) or
-    isotropic for None, times its energy correction `correction`) stands for the NDF lobe
-    exp(lambda_d (h.n - 1)) of the half vector h = (i + r) / |i + r|, with i the light direction
-    (the mirror of the axis about the reflector's `normal`, on its lit side) and
-    lambda_d = 4 (n.i) `sharpness`. The warp is exact only near the axis: at grazing incidence the
-    true reflection leans away from the horizon (the half vectors tilted away from the light
-    reflect below it), which the symmetric lobe cannot follow. Taken toward each receiver as a
-    smooth factor, like ``outgoing_factor``, it makes the reflector's radiance exact in that
-    direction. r, axis: unit, away from the reflector. Returns a Float in [SHAPE_MIN, SHAPE_MAX]
-    (computed in logs, so both lobes may underflow)."""
+    isotropic for None, times its energy correction `correction`) stands for the NDF lobe of the
+    half vector h = (i + r) / |i + r|, with i the light direction (the mirror of the axis about
+    the reflector's `normal`, on its lit side): for Beckmann (`beckmann`, Bool) the NDF itself
+    over its peak, exp(-tan^2 theta_h / alpha^2) / cos^4 theta_h, for GGX its SG lobe
+    exp(lambda_d (h.n - 1)) (one of ``sg.ndf_lobes``' fit), with lambda_d = 2 / alpha^2 =
+    4 (n.i) `sharpness`. The warp is exact only near the axis: at grazing incidence the true
+    reflection leans away from the horizon (the half vectors tilted away from the light reflect
+    below it), which the symmetric lobe cannot follow. Taken toward each receiver as a smooth
+    factor, like ``outgoing_factor``, it makes the reflector's radiance exact in that direction.
+    Beckmann's one SG lobe is narrower than its NDF (0.875 of its projected area at alpha 0.5,
+    0.98 at 0.2), which the energy correction makes up; taken as exact here, its SG had the
+    factor undo that correction (an alpha 0.5 panel's light 0.87 of the path tracer's).
+    r, axis: unit, away from the reflector. Returns a Float in [SHAPE_MIN, SHAPE_MAX] (computed
+    in logs, so both lobes may underflow)."""
     cos_i = dr.maximum(dr.dot(normal, axis), COS_EPS)
     i = 2.0 * cos_i * normal - axis
     h = dr.normalize(i + r)
-    log_exact = 4.0 * cos_i * sharpness * (dr.dot(h, normal) - 1.0)
+    lam_d = 4.0 * cos_i * sharpness
+    cos_h = dr.clip(dr.dot(h, normal), COS_EPS, 1.0)
+    cos2 = dr.square(cos_h)
+    log_exact = dr.select(beckmann, -0.5 * lam_d * (1.0 - cos2) / cos2 - 4.0 * dr.log(cos_h),
+                          lam_d * (cos_h - 1.0))
     log_model = sg.stretched_sg_log(r, axis, sharpness, stretch)
     log_ratio = log_exact - log_model - dr.log(dr.maximum(correction, 1e-30))
     return dr.exp(dr.clip(log_ratio, math.log(SHAPE_MIN), math.log(SHAPE_MAX)))
@@ -143,7 +152,7 @@ def shape_factor(b, s, active, axis, normal, sharpness, alpha, ggx):
 
     def factor(w, stretch, held):
         c = lobe_energy.correction(alpha, cos_i, ggx, stretch is not None)
-        R = lobe_shape_factor(-w, -axis, normal, sharpness, stretch, c)
+        R = lobe_shape_factor(-w, -axis, normal, sharpness, stretch, c, ~ggx)
         return dr.select(point, held_blend(R, held, sharpness), 1.0)
     return factor
 

@@ -473,6 +473,22 @@ def _against_path_tracer(scene, label, spp, integrator=None):
     return e, l1
 
 
+@pytest.mark.parametrize("side", ["reflector", "receiver"])
+def test_rough_beckmann_metal_gets_the_path_tracers_light(side):
+    """Mitsuba's default microfacet distribution at alpha 0.5, as the glossy panel that reflects
+    the light onto the floor, or as the floor that reflects the lit diffuse panel (32 x 32). Its
+    SG lobe exp(2 / alpha^2 (h.n - 1)) / (pi alpha^2) holds 0.875 of the NDF's projected area
+    at alpha 0.5 (0.98 at 0.2): the energy correction (``lobe_energy``) makes that up, and the
+    lobes' shape factor (``reflected_light.lobe_shape_factor``) undid it while it took that SG
+    for the exact NDF (measured, energy / rel L1 against the path tracer: reflector 0.868 /
+    0.133, receiver 0.859 / 0.143; with the Beckmann NDF itself 0.998 / 0.027 and 0.994 / 0.025)."""
+    metal = rough_conductor(0.5)
+    d = plane_and_panel(metal, res=32) if side == "reflector" else \
+        plane_and_panel(diffuse([0.7, 0.7, 0.7]), res=32, floor=metal)
+    e, l1 = _against_path_tracer(mi.load_dict(d), f"Beckmann 0.5 {side}", 4096)
+    assert abs(e - 1) < 0.03 and l1 < 0.05
+
+
 def _panel_and_ball(placement, instanced):
     """The floor with the panel and the ball moved by `placement`: as shapes of their own, or
     as a shapegroup placed by an instance."""
