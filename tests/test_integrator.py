@@ -543,7 +543,8 @@ def test_a_scene_of_small_triangles_only_renders():
     a point light): the test for big triangles that a light's cone could fall inside finds none
     (an empty batch once stopped the pre-render step with "operands have incompatible sizes").
     The light is the path tracer's within what a glossy ball over a diffuse one allows (measured
-    0.91 / 0.175: a curved receiver under a curved reflector, not looked into yet)."""
+    0.928 / 0.165, 0.909 / 0.175 before Beckmann's shape factor took its NDF: the rest is not
+    looked into yet, README "configurations outside the shipped scenes")."""
     d = {"type": "scene", "sensor": sensor(32),
          "ball": {"type": "sphere", "radius": 0.3, "bsdf": rough_conductor(0.2)},
          "under": {"type": "sphere", "center": [0, -1, 0], "radius": 0.5, "bsdf": diffuse(0.5)},
