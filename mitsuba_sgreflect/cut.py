@@ -650,9 +650,9 @@ class SharedCuts:
 #: (six levels) catches the merges that go wrong and few others: at 24 x 24 a Beckmann floor
 #: under a panel standing on it, whose mirror image moves several pixels between cut points,
 #: has its bad merges at 1e2 - 1e5 thresholds (rel L1 against the path tracer 0.074 unrefined,
-#: 0.053 at 64, 0.051 at 4 = a cut of its own per pixel), while the glossy ring's near field,
+#: 0.054 at 64, 0.051 at 4 = a cut of its own per pixel), while the glossy ring's near field,
 #: whose bounds are loose where its estimates are good, refines at 4 in 24 % of its merged
-#: pixels (11 % more elements evaluated), at 64 in 11 % (2.5 % more).
+#: pixels (11 % more elements evaluated), at 64 in 11 % (1.2 % more).
 MERGE_SLACK = 64.0
 
 

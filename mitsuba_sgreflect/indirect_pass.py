@@ -437,10 +437,9 @@ class SharedCutPass:
             # of each SIMD packet, so lanes of like length share packets
             order = np.argsort(cuts.counts[rows].max(axis=1), kind='stable')
             mine = rows[order]
-            shared = cut.SharedCuts(*(to_device(T, a, t) for T, a, t in (
-                (mi.UInt32, cuts.ids, np.uint32), (mi.UInt32, cuts.counts, np.uint32),
-                (mi.UInt32, cuts.levels, np.uint32), (mi.Float, cuts.scales, np.float32))), cuts.ids.shape[1],
-                                    [to_device(mi.UInt32, mine[:, k], np.uint32) for k in range(3)])
+            u32 = lambda a: to_device(mi.UInt32, a, np.uint32)
+            shared = cut.SharedCuts(u32(cuts.ids), u32(cuts.counts), u32(cuts.levels), to_device(mi.Float, cuts.scales),
+                                    cuts.ids.shape[1], [u32(mine[:, k]) for k in range(3)])
             light[order] = _shade(shade_fn, sensor, px[order], py[order], size, shared,
                                   None if texture is None else texture[order])
         return light
