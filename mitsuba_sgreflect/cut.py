@@ -622,11 +622,12 @@ def tree_radiance(scene, si, data, rec, L, leaf, active, cut_error, max_cut, vis
     state = (mi.UInt32(0), cuts, [mi.Float(0.0)] * LEVELS, zero, mi.Float(0.0), L_est, [zero] * 4)
     _, (Ls, counts), _, cur, written, *_ = dr.while_loop(state, lambda r, *_: active & (r < n_roots), tree_body,
                                                          label="sgreflect_trees")
+    L = L + _pick(Ls, cur)
     if record is not None:
         dr.scatter(record.size, mi.UInt32(written), lane, active)
         dr.scatter(record.level, cur, lane, active)
-        dr.scatter(record.scale, dr.maximum(_mean(L + _pick(Ls, cur)) + direct, dark), lane, active)
-    return L + _pick(Ls, cur), _pick(counts, cur)
+        dr.scatter(record.scale, dr.maximum(_mean(L) + direct, dark), lane, active)
+    return L, _pick(counts, cur)
 
 
 @dataclass
@@ -677,9 +678,10 @@ def merged_cut_radiance(scene, si, data, rec, L, leaf, active, visibility, share
     N = data.n_triangles
     begin = [r * shared.cap for r in shared.rows]
     end = [p + dr.gather(mi.UInt32, shared.size, r, active) for p, r in zip(begin, shared.rows)]
-    level = dr.maximum(dr.maximum(*(dr.gather(mi.UInt32, shared.level, r, active) for r in shared.rows[:2])),
-                       dr.gather(mi.UInt32, shared.level, shared.rows[2], active))
-    scale = sum(dr.gather(mi.Float, shared.scale, r, active) for r in shared.rows) * (1.0 / 3.0)
+    corners = lambda T, values: [dr.gather(T, values, r, active) for r in shared.rows]
+    l0, l1, l2 = corners(mi.UInt32, shared.level)
+    level = dr.maximum(dr.maximum(l0, l1), l2)
+    scale = sum(corners(mi.Float, shared.scale)) * (1.0 / 3.0)
     threshold = _threshold(level, cut_error, _grid_power(cut_error)) * scale
     node = lambda name, e, act: dr.gather(mi.UInt32, b[name], e - N, act)
 
