@@ -119,6 +119,19 @@ CASES["instance: a turned, mirrored panel and ball"] = instanced
 CASES["22-degree spot, its cone inside a floor triangle"] = lambda r: floor_and(r, panel(metal(0.2)), light={
     "type": "spot", "cutoff_angle": 22, "beam_width": 20, "intensity": rgb(8.0),
     "to_world": T().look_at(origin=[0.5, 2.0, 1.5], target=[0, 0.3, -0.5], up=[0, 1, 0])})
+
+
+def two_balls(res, alpha):
+    """A GGX silver ball 0.2 above a diffuse ball, lit from behind: seen from the front, the light
+    they exchange sits at their rims, where the metal ball is seen and lit at grazing angles."""
+    return {"type": "scene", "sensor": sensor(res, origin=(0, 3.0, 4.0), target=(0, -0.3, 0)) | {"fov": 14},
+            "ball": {"type": "sphere", "radius": 0.3, "bsdf": metal(alpha, "ggx")},
+            "under": {"type": "sphere", "center": [0, -1, 0], "radius": 0.5, "bsdf": diffuse([0.5, 0.5, 0.5])},
+            "light": {"type": "point", "position": [0, 3, -3], "intensity": rgb(10.0)}}
+
+
+for _alpha in (0.2, 0.5):
+    CASES[f"GGX {_alpha} ball over a diffuse ball, lit from behind"] = lambda r, a=_alpha: two_balls(r, a)
 GRAZING_ALPHAS = (0.1, 0.25, 0.5)
 
 

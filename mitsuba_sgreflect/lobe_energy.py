@@ -28,8 +28,10 @@ from .device_arrays import to_device
 
 ALPHA_MIN, ALPHA_MAX, N_ALPHA = 0.005, 1.0, 24
 COS_MIN, N_COS = sg.STRETCH_MIN_COS, 16
-#: Bounds of the correction: near grazing both energies are tiny and their ratio is not to be trusted.
-C_MIN, C_MAX = 0.67, 1.5
+#: Bounds of the correction, which grows fast toward grazing (GGX 0.4, stretched: 1.4 at cos 0.28,
+#: 3.6 at 0.09, 38 at 0.02, where both energies are tiny). A rough metal ball's rim is seen at
+#: cos 0.1-0.2: 1.5 left it at 0.83 of the path tracer's light there, 4 gives 0.85.
+C_MIN, C_MAX = 0.67, 4.0
 
 
 def _grids():

@@ -94,9 +94,14 @@ def outgoing_factor(cos_r, alpha, ggx):
     return dr.select(cos_r > 0, g1 / c, 0.0)
 
 
-#: Range of ``lobe_shape_factor``: beyond it the exact lobe and the model are both negligible
-#: (or the model's far tail stands for light it was not fitted to).
-SHAPE_MIN, SHAPE_MAX = 0.1, 10.0
+#: Range of ``lobe_shape_factor``, which is taken in one direction per triangle. Below 0.1 the
+#: exact lobe is negligible there while the model's integral over the triangle sits nearer the
+#: axis (a Beckmann 0.15 floor's reflection of a panel: rel L1 0.032 -> 0.042 at 0.001). Above 1
+#: the exact lobe's tail is the heavier one, most at grazing angles: a GGX 0.5 ball's rim, seen
+#: or lit at grazing, got 0.89 of the path tracer's light at 10, 0.91 at 100; at 1000 the one
+#: direction stood for triangles the model falls by orders of magnitude across (the Cornell box
+#: floor's pixels up to 1.7x too bright; ``benchmarks/unseen_configurations.py``).
+SHAPE_MIN, SHAPE_MAX = 0.1, 100.0
 
 
 def lobe_shape_factor(r, axis, normal, sharpness, stretch, correction, beckmann):
@@ -142,9 +147,10 @@ def shape_factor(b, s, active, axis, normal, sharpness, alpha, ggx):
     part of the lobe. Where it holds all of it, the energy correction c alone is: R is 1/c at the
     lobe's peak (w would be near it), and R(w) times the integral would undo the correction,
     while the model times R integrates to the model's energy (c is 0.97-1.5 for GGX alpha
-    0.1-0.5 from normal incidence to cos 0.2). So the factor is R(w) (1 - held) + held. (No
-    measurable change on the ring and the grazing-floor tests, whose triangles hold small parts
-    of their lobes: the ring's indirect rel L1 0.0361 with R(w) alone and with this.) 1 for an
+    0.1-0.5 from normal incidence to cos 0.2, up to ``lobe_energy.C_MAX`` toward grazing). So
+    the factor is R(w) (1 - held) + held. (No measurable change on the ring and the grazing-floor
+    tests, whose triangles hold small parts of their lobes: the ring's indirect rel L1 0.0361
+    with R(w) alone and with this.) 1 for an
     area light's slot (slot_point 0): the exact form holds for a point light's lobe, not for its
     convolution with an SG light."""
     point = dr.gather(mi.Float, b['slot_point'], s, active) > 0

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import mitsuba as mi
 
-from mitsuba_sgreflect import geometry, indirect_pass, scene_data, scene_order
+from mitsuba_sgreflect import geometry, indirect_pass, lobe_energy, reflected_light, scene_data, scene_order
 from conftest import (T, diffuse, energy_ratio, indirect_reference, plane_and_panel, relative_l1,
                       render, rough_conductor, sensor)
 
@@ -606,6 +606,44 @@ def test_a_curved_reflector_lights_the_floor_it_stands_on(shape):
     e, e_floor = energy_ratio(ours, ref), energy_ratio(ours[floor], ref[floor])
     print(f"{shape['type']}: energy ratio {e:.3f}, on the floor {e_floor:.3f}, relative L1 {relative_l1(ours, ref):.3f}")
     assert abs(e - 1) < 0.06 and abs(e_floor - 1) < 0.09
+
+
+def _two_balls(res):
+    """A GGX 0.5 silver ball 0.2 above a diffuse ball, lit from behind and seen from the front:
+    the light they exchange is at their rims, where the metal ball is seen (diffuse -> glossy)
+    and lit (glossy -> diffuse) at grazing angles."""
+    return mi.load_dict({
+        "type": "scene", "sensor": sensor(res, origin=(0, 3.0, 4.0), target=(0, -0.3, 0), fov=14),
+        "ball": {"type": "sphere", "radius": 0.3, "bsdf": rough_conductor(0.5, "ggx")},
+        "under": {"type": "sphere", "center": [0, -1, 0], "radius": 0.5, "bsdf": diffuse(0.5)},
+        "light": {"type": "point", "position": [0, 3, -3], "intensity": {"type": "rgb", "value": 10.0}}})
+
+
+def test_rims_seen_and_lit_at_grazing_get_the_path_tracers_light(monkeypatch):
+    """At grazing angles the GGX lobes' tails are far heavier than their warped SGs': the lobes'
+    shape factor (``reflected_light.lobe_shape_factor``) went past its old bound of 10 there, and
+    the energy correction (``lobe_energy``) past its old 1.5. Both bounds are checked against the
+    path tracer here, on the metal ball's pixels seen within 73 degrees of grazing (cos < 0.3)
+    and on the diffuse ball's (energy against the path tracer; measured: 0.913 and 0.931 with the
+    old bounds, 0.945 and 0.958 with SHAPE_MAX 100 and C_MAX 4)."""
+    scene = _two_balls(48)
+    ref = indirect_reference(scene, spp=4096, passes=2)
+    cos_o = indirect_pass.pixel_centres(lambda ray: dr.abs(dr.dot(scene.ray_intersect(ray).n, ray.d)),
+                                        scene.sensors()[0])
+    rim = indirect_pass.shape_mask(scene, "ball") & (cos_o < 0.3)
+    under = indirect_pass.shape_mask(scene, "under")
+    ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
+    with monkeypatch.context() as m:
+        m.setattr(reflected_light, "SHAPE_MAX", 10.0)
+        m.setattr(lobe_energy, "C_MAX", 1.5)
+        lobe_energy.table.cache_clear(), lobe_energy.device_table.cache_clear()
+        old = render(_two_balls(48), {"type": "sgreflect", "direct": False}, spp=1)
+    lobe_energy.table.cache_clear(), lobe_energy.device_table.cache_clear()
+    e = [energy_ratio(img[mask], ref[mask]) for img in (ours, old) for mask in (rim, under)]
+    print(f"rim ({rim.sum()} pixels) {e[0]:.3f}, diffuse ball {e[1]:.3f}; old bounds {e[2]:.3f}, {e[3]:.3f}")
+    assert rim.sum() > 30
+    assert e[0] > 0.92 and e[1] > 0.92
+    assert 1 - e[0] < 0.8 * (1 - e[2]) and 1 - e[1] < 0.8 * (1 - e[3])
 
 
 @pytest.mark.parametrize("scale", [1e-3, 1e3])
