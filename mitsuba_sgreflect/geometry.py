@@ -61,6 +61,13 @@ class Triangles:
         return n
 
     @property
+    def normal_spread(self):
+        """(N,) largest angle [rad] between two of each triangle's vertex normals (0 where flat)."""
+        n = self.normals
+        cos = np.minimum.reduce([np.einsum('ij,ij->i', n[:, a], n[:, b]) for a, b in ((0, 1), (1, 2), (0, 2))])
+        return np.arccos(np.clip(cos, -1.0, 1.0))
+
+    @property
     def max_edge(self):
         v = self.vertices
         return np.max(np.stack([np.linalg.norm(v[:, (k + 1) % 3] - v[:, k], axis=1) for k in range(3)]), axis=0)

@@ -48,11 +48,19 @@ SHADOW_SPLIT_LEVELS, SHADOW_SPLIT_LEVELS_HARD = 3, 6
 #: changes along its edges: found at this many points per edge, then by bisections
 #: (``_cut_along_shadow_lines``).
 SHADOW_EDGE_SAMPLES, SHADOW_EDGE_BISECTIONS = 16, 6
+#: Glossy triangles on a curved surface are split until their vertex normals differ by at most
+#: GRAZING_SPREAD times the cosine of the light's incidence (at least COS_GRAZING_MIN), in
+#: radians: lit at grazing, a lobe's irradiance, sharpness and shadowing change across a facet by
+#: more than its one set of them stands for (a GGX 0.5 ball lit from behind, its light on the
+#: diffuse ball under it: 0.911 -> 0.949 of the path tracer's; no shipped scene's triangles
+#: reach the bound).
+GRAZING_SPREAD, COS_GRAZING_MIN = 1.0, 0.05
 #: The subdivision toward the lights and the first shadow splits add at most this share of
 #: ``max_triangles`` to the lit input triangles, the subdivision toward nearby glossy surfaces at
-#: most NEAR_SUBDIVISION_SHARE more; the hard shadow boundaries' further splits and cuts may use
-#: the rest (``_subdivide``, ``_budget``).
-LIGHT_SUBDIVISION_SHARE, NEAR_SUBDIVISION_SHARE = 0.1, 0.5
+#: most NEAR_SUBDIVISION_SHARE more, the split at grazing incidence GRAZING_SUBDIVISION_SHARE
+#: more; the hard shadow boundaries' further splits and cuts may use the rest (``_subdivide``,
+#: ``_budget``).
+LIGHT_SUBDIVISION_SHARE, NEAR_SUBDIVISION_SHARE, GRAZING_SUBDIVISION_SHARE = 0.1, 0.5, 0.1
 #: Receiver-visibility shadow rays aim at a triangle's centroid and at these points toward each
 #: vertex (barycentric weight of the vertex).
 VIS_TOWARD_VERTEX = 0.6
@@ -392,6 +400,19 @@ def _light_distance(scene, centroids, emitters):
     return d
 
 
+def _incidence_cosine(points, normals, emitters):
+    """(N,) smallest |cos| between each normal and the direction from its point to a light
+    (toward an area light's centre; 1 where there are no points or lights)."""
+    cos = np.ones(len(points))
+    if len(points) == 0:
+        return cos
+    for e in emitters:
+        ds, _ = lights.sample_emitter(e, points, normals, np.array([[0.5, 0.5]]))
+        d = np.asarray(ds.d.numpy(), np.float64).reshape(3, -1).T
+        cos = np.minimum(cos, np.abs(np.einsum('ij,ij->i', normals, np.broadcast_to(d, points.shape))))
+    return cos
+
+
 def _nearest_glossy_partner(scene, tris, glossy, both_sides):
     """(N,) distance from each triangle's centroid to the nearest surface it exchanges glossy
     light with: any surface facing it where the triangle is `glossy` (N,), else a glossy one (a
@@ -507,7 +528,9 @@ def _subdivide(scene, tris, tri_mat, table, emitters, settings, warned):
        SHADOW_SPLIT_LEVELS times at most, within the same share: a triangle half in shadow would
        otherwise shine with half its light from all of its area, also from the part in the light;
     2. toward the surfaces they exchange glossy light with (``_nearest_glossy_partner``), within
-       NEAR_SUBDIVISION_SHARE more;
+       NEAR_SUBDIVISION_SHARE more, and where glossy and curved until their normals' spread is
+       small against the light's incidence (``_split_at_grazing_incidence``), within
+       GRAZING_SUBDIVISION_SHARE more;
     3. along the hard shadow boundaries of point, spot and directional lights (sharp at every
        scale), down to SHADOW_SPLIT_LEVELS_HARD levels below step 1's size in all, within
        max_triangles; what such a boundary still crosses is then cut along it
@@ -526,6 +549,10 @@ def _subdivide(scene, tris, tri_mat, table, emitters, settings, warned):
         step1 = step1[s]
     tris, s = _subdivide_near_glossy_partners(scene, tris, tri_mat[src[step1]], table, settings, warned,
                                               budget(LIGHT_SUBDIVISION_SHARE + NEAR_SUBDIVISION_SHARE))
+    step1 = step1[s]
+    tris, s = _split_at_grazing_incidence(tris, tri_mat[src[step1]], table, emitters, settings, warned,
+                                          budget(LIGHT_SUBDIVISION_SHARE + NEAR_SUBDIVISION_SHARE
+                                                 + GRAZING_SUBDIVISION_SHARE))
     step1 = step1[s]
     if shadows:
         tris, s = _split_crossed(scene, tris, settings, warned, size[step1] / 2 ** SHADOW_SPLIT_LEVELS_HARD,
@@ -552,6 +579,29 @@ def _subdivide_near_glossy_partners(scene, tris, tri_mat, table, settings, warne
     out, src, capped = geometry.subdivide(tris, target, budget)
     if capped:
         _warn_once(warned, f"the subdivision toward nearby glossy surfaces stopped at {budget} triangles "
+                           f"(max_triangles={settings.max_triangles}; raise max_triangles)")
+    return out, src
+
+
+def _split_at_grazing_incidence(tris, tri_mat, table, emitters, settings, warned, budget):
+    """Split the glossy triangles on curved surfaces (`tri_mat`: their material rows of `table`)
+    until their vertex normals differ by at most GRAZING_SPREAD times the cosine of the light's
+    incidence (``Triangles.normal_spread``, ``_incidence_cosine``), to at most `budget`
+    triangles; returns the triangles and the index of the input triangle each comes from."""
+    glossy = table['specular'][tri_mat].max(axis=1) > 0
+
+    def target(cur, src):
+        edge = np.full(len(cur), np.inf)
+        spread = np.where(glossy[src], cur.normal_spread, 0.0)
+        curved = np.nonzero(spread > 0)[0]
+        cos = _incidence_cosine(cur.centroids[curved], cur.shading_normals[curved], emitters)
+        # the normals' spread shrinks with the edge: the edge at which it is the allowed one
+        edge[curved] = cur.max_edge[curved] * GRAZING_SPREAD * np.maximum(cos, COS_GRAZING_MIN) / spread[curved]
+        return edge
+
+    out, src, capped = geometry.subdivide(tris, target, budget)
+    if capped:
+        _warn_once(warned, f"the split of glossy triangles lit at grazing incidence stopped at {budget} triangles "
                            f"(max_triangles={settings.max_triangles}; raise max_triangles)")
     return out, src
 

@@ -621,29 +621,40 @@ def _two_balls(res):
 
 def test_rims_seen_and_lit_at_grazing_get_the_path_tracers_light(monkeypatch):
     """At grazing angles the GGX lobes' tails are far heavier than their warped SGs': the lobes'
-    shape factor (``reflected_light.lobe_shape_factor``) went past its old bound of 10 there, and
-    the energy correction (``lobe_energy``) past its old 1.5. Both bounds are checked against the
-    path tracer here, on the metal ball's pixels seen within 73 degrees of grazing (cos < 0.3)
-    and on the diffuse ball's (energy against the path tracer; measured: 0.913 and 0.931 with the
-    old bounds, 0.945 and 0.958 with SHAPE_MAX 100 and C_MAX 4)."""
+    shape factor (``reflected_light.lobe_shape_factor``) goes past its old bound of 10 there,
+    and the energy correction (``lobe_energy``) past its old 1.5; and lit at grazing, the metal
+    ball's facets near its terminator are split until their normals' spread is small against
+    the light's incidence (``scene_data.GRAZING_SPREAD``). Each is checked against the path
+    tracer by turning it off, on the metal ball's pixels seen within 73 degrees of grazing
+    (cos < 0.3; the diffuse ball's light) and on the diffuse ball's (the metal ball's light).
+    Measured (energy against the path tracer, rim / diffuse ball): 0.948 / 0.949; old bounds
+    0.916 / 0.916; no grazing split 0.947 / 0.911."""
+    def variant(**constants):
+        with monkeypatch.context() as m:
+            for module, name, value in constants.values():
+                m.setattr(module, name, value)
+            lobe_energy.table.cache_clear(), lobe_energy.device_table.cache_clear()
+            img = render(_two_balls(48), {"type": "sgreflect", "direct": False}, spp=1)
+        lobe_energy.table.cache_clear(), lobe_energy.device_table.cache_clear()
+        return img
+
     scene = _two_balls(48)
-    ref = indirect_reference(scene, spp=4096, passes=2)
+    # (at 2 x 4096 spp the caustic's fireflies put the diffuse ball's energy ratio 5 % off)
+    ref = indirect_reference(scene, spp=16384, passes=4)
     cos_o = indirect_pass.pixel_centres(lambda ray: dr.abs(dr.dot(scene.ray_intersect(ray).n, ray.d)),
                                         scene.sensors()[0])
     rim = indirect_pass.shape_mask(scene, "ball") & (cos_o < 0.3)
     under = indirect_pass.shape_mask(scene, "under")
     ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
-    with monkeypatch.context() as m:
-        m.setattr(reflected_light, "SHAPE_MAX", 10.0)
-        m.setattr(lobe_energy, "C_MAX", 1.5)
-        lobe_energy.table.cache_clear(), lobe_energy.device_table.cache_clear()
-        old = render(_two_balls(48), {"type": "sgreflect", "direct": False}, spp=1)
-    lobe_energy.table.cache_clear(), lobe_energy.device_table.cache_clear()
-    e = [energy_ratio(img[mask], ref[mask]) for img in (ours, old) for mask in (rim, under)]
-    print(f"rim ({rim.sum()} pixels) {e[0]:.3f}, diffuse ball {e[1]:.3f}; old bounds {e[2]:.3f}, {e[3]:.3f}")
+    old_bounds = variant(shape=(reflected_light, "SHAPE_MAX", 10.0), c=(lobe_energy, "C_MAX", 1.5))
+    unsplit = variant(split=(scene_data, "GRAZING_SPREAD", np.inf))
+    e = {name: (energy_ratio(img[rim], ref[rim]), energy_ratio(img[under], ref[under]))
+         for name, img in (("ours", ours), ("old bounds", old_bounds), ("no grazing split", unsplit))}
+    print(f"{rim.sum()} rim pixels; " + ", ".join(f"{k} {r:.3f} / {u:.3f}" for k, (r, u) in e.items()))
     assert rim.sum() > 30
-    assert e[0] > 0.92 and e[1] > 0.92
-    assert 1 - e[0] < 0.8 * (1 - e[2]) and 1 - e[1] < 0.8 * (1 - e[3])
+    assert e["ours"][0] > 0.93 and e["ours"][1] > 0.93
+    assert 1 - e["ours"][0] < 0.8 * (1 - e["old bounds"][0]) and 1 - e["ours"][1] < 0.8 * (1 - e["old bounds"][1])
+    assert 1 - e["ours"][1] < 0.8 * (1 - e["no grazing split"][1])
 
 
 @pytest.mark.parametrize("scale", [1e-3, 1e3])
