@@ -150,9 +150,8 @@ def shape_factor(b, s, active, axis, normal, sharpness, alpha, ggx):
     0.1-0.5 from normal incidence to cos 0.2, up to ``lobe_energy.C_MAX`` toward grazing). So
     the factor is R(w) (1 - held) + held. (No measurable change on the ring and the grazing-floor
     tests, whose triangles hold small parts of their lobes: the ring's indirect rel L1 0.0361
-    with R(w) alone and with this.) 1 for an
-    area light's slot (slot_point 0): the exact form holds for a point light's lobe, not for its
-    convolution with an SG light."""
+    with R(w) alone and with this.) 1 for an area light's slot (slot_point 0): the exact form
+    holds for a point light's lobe, not for its convolution with an SG light."""
     point = dr.gather(mi.Float, b['slot_point'], s, active) > 0
     cos_i = dr.dot(normal, -axis)
 
