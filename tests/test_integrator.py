@@ -629,9 +629,10 @@ def test_rims_seen_and_lit_at_grazing_get_the_path_tracers_light(monkeypatch):
     (cos < 0.3; the diffuse ball's light) and on the diffuse ball's (the metal ball's light).
     Measured (energy against the path tracer, rim / diffuse ball): 0.948 / 0.949; old bounds
     0.916 / 0.916; no grazing split 0.947 / 0.911."""
-    def variant(**constants):
+    def variant(*patches):
+        """The image with each (module, name, value) of `patches` set for its render."""
         with monkeypatch.context() as m:
-            for module, name, value in constants.values():
+            for module, name, value in patches:
                 m.setattr(module, name, value)
             lobe_energy.table.cache_clear(), lobe_energy.device_table.cache_clear()
             img = render(_two_balls(48), {"type": "sgreflect", "direct": False}, spp=1)
@@ -646,8 +647,8 @@ def test_rims_seen_and_lit_at_grazing_get_the_path_tracers_light(monkeypatch):
     rim = indirect_pass.shape_mask(scene, "ball") & (cos_o < 0.3)
     under = indirect_pass.shape_mask(scene, "under")
     ours = render(scene, {"type": "sgreflect", "direct": False}, spp=1)
-    old_bounds = variant(shape=(reflected_light, "SHAPE_MAX", 10.0), c=(lobe_energy, "C_MAX", 1.5))
-    unsplit = variant(split=(scene_data, "GRAZING_SPREAD", np.inf))
+    old_bounds = variant((reflected_light, "SHAPE_MAX", 10.0), (lobe_energy, "C_MAX", 1.5))
+    unsplit = variant((scene_data, "GRAZING_SPREAD", np.inf))
     e = {name: (energy_ratio(img[rim], ref[rim]), energy_ratio(img[under], ref[under]))
          for name, img in (("ours", ours), ("old bounds", old_bounds), ("no grazing split", unsplit))}
     print(f"{rim.sum()} rim pixels; " + ", ".join(f"{k} {r:.3f} / {u:.3f}" for k, (r, u) in e.items()))
