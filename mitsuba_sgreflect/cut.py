@@ -5,9 +5,12 @@ directions toward its bounding box (axis a_b, half-angle beta_b):
 
 - the **estimate** replaces the node's triangles by an SG visibility mask
   V(w) = c_N G(w; r_N, lambda_N) of the node's solid angle (r_N toward its centre, lambda_N from its
-  positional covariance across the line of sight), and its radiance by the node's mean diffuse
-  radiance and merged reflected lobes (``tree.node_lobes``); each of the four terms is then one
-  closed-form SG inner product (the product with the receiver's lobe first, for glossy receivers);
+  positional covariance across the line of sight), its diffuse light by the members' radiance
+  weighted by their projected areas toward x (``tree.node_radiant_vectors``: sum L A n . (x - c)
+  / d^3 per side, the mask then normalised to 1), and its glossy light by the merged reflected
+  lobes (``tree.node_lobes``) over the mask of the node's solid angle; each of the four terms is
+  then one closed-form SG inner product (the product with the receiver's lobe first, for glossy
+  receivers);
 - the **bound** [lo, hi] holds every member's value: the solid angle between
   A max(0, cos(angle(n_N, -a_b) + cone_N + beta_b)) / d_max^2 and A cos(max(0, angle(n_N, -a_b) -
   cone_N - beta_b)) / d_min^2 (a member's solid angle is at most its area times its largest
@@ -147,6 +150,7 @@ def _load(words, depth):
 class _NodeView:
     """One inner node seen from the receivers: directions, solid angle and its bounds."""
     r: mi.Vector3f          # unit direction from the receiver to the node's centre
+    d2: mi.Float            # the centre's distance squared
     a_b: mi.Vector3f        # axis of the cone of directions toward the node's bounding box
     beta_b: mi.Float        # its half-angle (pi when the receiver is inside the bounding sphere)
     inside: mi.Bool         # the receiver is inside the bounding box: the upper bound is unbounded
@@ -162,7 +166,7 @@ class _NodeView:
     omega_lo_front: mi.Float
     omega_lo_back: mi.Float
     mask_sharpness: mi.Float
-    mask_scale: mi.Float    # c_N: the mask c_N G(w; r, lambda_N) integrates to omega
+    mask_scale: mi.Float    # c_N: the mask c_N G(w; r, lambda_N) integrates to 1
     cos_x: mi.Float         # receiver cosine n . r, clamped to >= 0, and its range over the cone
     cos_x_lo: mi.Float
     cos_x_hi: mi.Float
@@ -224,7 +228,7 @@ def _view(b, n, rec, active):
     sigma2 = dr.maximum(0.5 * (xx + yy + zz - rSr), 1e-12 * d2)
     lam_n = d2 / sigma2
     omega = dr.abs(dr.dot(S, r)) / d2
-    mask_scale = omega * lam_n / (2.0 * dr.pi * (1.0 - dr.exp(-2.0 * lam_n)))
+    mask_scale = lam_n / (2.0 * dr.pi * (1.0 - dr.exp(-2.0 * lam_n)))
 
     delta_n = sg.angle_between(rec.n, a_b)
     step = dr.minimum(delta_n, beta_b)
@@ -233,7 +237,7 @@ def _view(b, n, rec, active):
     turn = dr.select(perp_n > 1e-7, perp / dr.maximum(perp_n, 1e-7), 0.0)
     w_hi = dr.normalize(a_b * dr.cos(step) + turn * dr.sin(step))
     return _NodeView(
-        r=r, a_b=a_b, beta_b=beta_b, inside=inside, behind=behind, front=dr.dot(normal, -r) > 0,
+        r=r, d2=d2, a_b=a_b, beta_b=beta_b, inside=inside, behind=behind, front=dr.dot(normal, -r) > 0,
         front_possible=theta - spread < half, back_possible=theta + spread > half,
         front_certain=theta + spread < half, back_certain=theta - spread > half,
         omega=omega, omega_hi_front=omega_hi(theta - spread), omega_hi_back=omega_hi(dr.pi - theta - spread),
@@ -247,7 +251,8 @@ def _view(b, n, rec, active):
 
 def _mask_integral(V, axis, sharpness, stretch=None):
     """Integral of the unit SG G(w; axis, sharpness), or of that SG stretched by `stretch`
-    (``sg.WarpStretch``), against the node's visibility mask.
+    (``sg.WarpStretch``), against the node's visibility mask normalised to integrate to 1 (times
+    the node's solid angle it is the integral over the node).
 
     Stretched: in the lobe's isotropic frame (w' = M^-1 w / |M^-1 w|, dw' = J dw with
     J = |M^-1 w|^-3) the mask becomes, near r, an SG around r' = M^-1 r / |M^-1 r| of the same
@@ -293,23 +298,28 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
         hi_sum += dr.select(on, hi, 0.0)
 
     if fx['diffuse_diffuse'] or fx['diffuse_glossy']:
-        side = lambda name: [dr.gather(mi.Color3f, b[f'radiance_{name}{s}'], e, active) for s in ('', '_lo', '_hi')]
-        (mf, lf, hf), (mb, lb, hb) = side('front'), side('back')
+        side = lambda name: [dr.gather(mi.Color3f, b[f'radiance_{name}{s}'], e, active) for s in ('_lo', '_hi')]
+        (lf, hf), (lb, hb) = side('front'), side('back')
         eta = dr.gather(mi.Float, b['tri_diffuse_eta'], rep, active)
-        Ld = dr.select(V.front, mf, mb) * transmission(dr.abs(dr.dot(V.r, normal)), eta)
+        # the members' diffuse light per steradian toward the receiver, each weighted by its
+        # projected area (``tree.node_radiant_vectors``)
+        projected = lambda name: [dr.maximum(dr.dot(dr.gather(mi.Vector3f, b[f'node_radiant_{name}{c}'], n, active),
+                                                    -V.r), 0.0) for c in range(3)]
+        Ld_omega = (mi.Color3f(projected('front')) + mi.Color3f(projected('back'))) / V.d2 \
+            * transmission(dr.abs(dr.dot(V.r, normal)), eta)
         Ld_hi_omega = dr.maximum(dr.select(V.front_possible, hf * V.omega_hi_front, 0.0),
                                  dr.select(V.back_possible, hb * V.omega_hi_back, 0.0))
         Ld_lo_omega = dr.select(V.front_certain, lf * V.omega_lo_front, 0.0) + \
             dr.select(V.back_certain, lb * V.omega_lo_back, 0.0)
         if fx['diffuse_diffuse']:
             f = diffuse_w * V.cos_x
-            add(Ld * f * V.omega, diffuse_w * V.cos_x_lo * Ld_lo_omega, diffuse_w * V.cos_x_hi * Ld_hi_omega,
+            add(Ld_omega * f, diffuse_w * V.cos_x_lo * Ld_lo_omega, diffuse_w * V.cos_x_hi * Ld_hi_omega,
                 active & dr.any(rec.diffuse > 0))
         if fx['diffuse_glossy']:
             for lam, mu, (lo_k, hi_k) in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_stretched):
                 mask = _mask_integral(V, rec.lobe_axis, lam, rec.lobe_stretch)
-                mu_r = mu * held_blend(rec.lobe_shape(V.r, lam, True), mask, lam)
-                add(Ld * H * mu_r * mask, H * mu_r * lo_k * Ld_lo_omega, H_hi * mu_r * hi_k * Ld_hi_omega,
+                mu_r = mu * held_blend(rec.lobe_shape(V.r, lam, True), V.omega * mask, lam)
+                add(Ld_omega * H * mu_r * mask, H * mu_r * lo_k * Ld_lo_omega, H_hi * mu_r * hi_k * Ld_hi_omega,
                     active & dr.any(rec.specular > 0) & (mu > 0))
 
     if fx['glossy_diffuse'] or fx['glossy_glossy']:
@@ -355,14 +365,14 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
                     sums[k] = sums[k] + dr.select(on_t, factor * value, 0.0)
 
             if fx['glossy_diffuse']:
-                mask = _mask_integral(V, axis, lam, stretch)
+                mask = V.omega * _mask_integral(V, axis, lam, stretch)
                 term(shape(V.r, stretch, mask), A * diffuse_w * V.cos_x * mask,
                      A_lo * diffuse_w * V.cos_x_lo * gr_lo * omega_lo, A_hi * diffuse_w * V.cos_x_hi * gr_hi * omega_hi,
                      on & dr.any(rec.diffuse > 0))
             if fx['glossy_glossy']:
                 for lam_x, mu, (lo_k, hi_k), R_x in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_iso, shape_x):
                     p, lam_p, log_mu = sg.sg_product(axis, lam, rec.lobe_axis, lam_x)
-                    mask = dr.exp(log_mu) * _mask_integral(V, p, lam_p)
+                    mask = dr.exp(log_mu) * V.omega * _mask_integral(V, p, lam_p)
                     shapes = shape(V.r, None, mask) * held_blend(R_x, mask, lam_x)
                     term(shapes, A * H * mu * rec.lobe_iso * mask, A_lo * H * mu * x_iso_lo * lo_k * gi_lo * omega_lo,
                          A_hi * H_hi * mu * x_iso_hi * hi_k * gi_hi * omega_hi,

@@ -401,7 +401,14 @@ def triangle_radiance(scene, si, data, rec, t, active, pieces, visibility):
     b, fx = data.buffers, data.effects
     x = mi.Point3d(rec.p)
     T = _reflector(b, t, x, rec.p, active)
-    on = active & T.off_plane
+    # a triangle wholly behind the receiver's tangent plane sends it nothing, as a tree node's
+    # bounding box there does (``cut``): the SG integral over it would count the lobes' tails
+    # below the horizon, and the smooth factors' one direction per triangle can lie above it
+    # (brute force took 2 % of a grazing-lit panel's light from the floor behind it)
+    n = mi.Vector3d(rec.n)
+    height = functools.reduce(dr.maximum, [dr.dot(n, ak) for ak in T.a])
+    reach = functools.reduce(dr.maximum, [dr.norm(ak) for ak in T.a])
+    on = active & T.off_plane & (height > 1e-6 * reach)
     has_diffuse = on & dr.any(rec.diffuse > 0)
     has_glossy = on & dr.any(rec.specular > 0)
     seen = mi.Float(-1.0)                # -1: not traced yet
@@ -490,6 +497,10 @@ def indirect(scene, si, data, rec, active, pieces, visibility, cut_error, max_cu
     where it is too coarse for the receiver (``cut.merged_cut_radiance``).
     with_direct: the image holds the direct light too, so the cut's threshold is taken against
     the receiver's direct light (``direct_estimate``) plus its one-bounce light."""
+    if not any(data.effects.values()):          # nothing reflects (every reflector in shadow)
+        zero = dr.select(active, mi.Float(0.0), 0.0)
+        return mi.Color3f(zero), zero
+
     def leaf(t, act):       # a function of its own in the kernel (``kernel_function``)
         return kernel_function.call(lambda si, rec, t, active: triangle_radiance(scene, si, data, rec, t, active,
                                                                                  pieces, visibility),

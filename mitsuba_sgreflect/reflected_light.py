@@ -192,7 +192,7 @@ def reflected_light(tris, tri_material, incident, table, texture_scale):
     inv_l, dist = incident.inv_sharpness[lit], incident.distance[lit]
 
     # Diffuse part, summed per triangle and side.
-    T_i = _np(transmission(_f(cos_i), _f(table['diffuse_eta'][m])))
+    T_i = _np(transmission(_f(cos_i), _f(table['diffuse_eta'][m]))) if len(m) else np.zeros(0)
     diffuse_scale, specular_scale = texture_scale
     Ld = table['diffuse'][m] * diffuse_scale[t] / np.pi * (E * (cos_i * T_i)[:, None])
     diffuse = np.zeros((N, 2, 3))

@@ -187,6 +187,9 @@ def prepare(scene, settings: Settings) -> SceneData:
 
     # Triangles that send out no diffuse light are skipped by the diffuse loop.
     lit = refl.diffuse.reshape(len(tris), -1).max(axis=1) > 0
+    if not lit.any() and not len(refl.lobe_triangle):
+        _warn_once(warned, "sgreflect: no reflector is lit (every surface a light reaches is in shadow or "
+                           "faces away from it): there is no one-bounce light, the image is the direct light")
 
     # 4. Effects.
     receivers = np.array(sorted(set(shape_mat)))
@@ -219,6 +222,7 @@ def prepare(scene, settings: Settings) -> SceneData:
     tree = reflector_tree.build(tris.vertices[order], np.where(in_tree[order], tri_group[order], -1 - np.arange(N)),
                                 settings.tree_threshold, TREE_NORMAL_SCALE * diag, sn[order])
     radiance = reflector_tree.node_radiance(tree, refl.diffuse[order])
+    radiant = reflector_tree.node_radiant_vectors(tree, refl.diffuse[order])
     lobes = reflector_tree.node_lobes(tree, amplitude, axis, sharpness, stretch, iso)
     build_s = time.perf_counter() - timer
 
@@ -263,6 +267,9 @@ def prepare(scene, settings: Settings) -> SceneData:
     b['node_centre'] = f32(tree.centre[node])
     b['node_area'] = f32(tree.area[node])
     b['node_area_vector'] = f32(tree.area_vector[node])
+    for side, name in enumerate(('front', 'back')):
+        for c in range(3):
+            b[f'node_radiant_{name}{c}'] = f32(radiant[node, side, c])
     b['node_normal'] = f32(tree.normal[node])
     b['node_cone'] = f32(tree.cone[node])
     b['node_box_lo'], b['node_box_hi'] = f32(tree.box_lo[node]), f32(tree.box_hi[node])

@@ -14,7 +14,7 @@ Node statistics are then combined bottom-up from the children (`combine`): area,
 centre, area vector sum(A n), bounding box, positional covariance (the triangles' own extent
 included), normal cone (holding the face and shading normals), and the member nearest the centre
 (the node's representative). Radiance and reflected lobes are aggregated the same way by
-`node_radiance` and `node_lobes`.
+`node_radiance`, `node_radiant_vectors` and `node_lobes`.
 """
 from dataclasses import dataclass
 
@@ -249,6 +249,23 @@ def node_radiance(tree, radiance):
         lo[e] = lo[ch].min(axis=1)
         hi[e] = hi[ch].max(axis=1)
     return total / per_area, lo, hi
+
+
+def node_radiant_vectors(tree, radiance):
+    """(E, 2, 3, 3): per element and side (front, back), the sum over its triangles of L A n per
+    colour channel (rows), L the triangle's diffuse radiance on that side (radiance: (N, 2, 3)),
+    A its area and n its face normal on that side (the back's is -n). Its dot product with the
+    unit direction from the element toward a receiver, over the distance squared, is the diffuse
+    light per steradian the receiver gets from it to first order: each member weighted by its
+    projected area, where the mean radiance times the projected solid angle weights them by
+    area (a box's bright top seen from above counted as dim as its sides)."""
+    N, E = tree.n_triangles, len(tree.area)
+    sides = np.array([1.0, -1.0])[None, :, None, None]
+    out = np.zeros((E, 2, 3, 3))
+    out[:N] = radiance[:, :, :, None] * tree.area_vector[:N, None, None, :] * sides
+    for e, ch in tree.levels():
+        out[e] = out[ch].sum(axis=1)
+    return out
 
 
 @dataclass

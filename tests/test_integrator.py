@@ -265,6 +265,43 @@ def test_scene_without_emitter_or_reflector_is_an_error():
     assert "no surface that reflects light" in _messages(e.value)
 
 
+def test_a_scene_whose_reflectors_are_all_in_shadow_renders_its_direct_light():
+    """A box under a ceiling that a directional light from above cannot get past: nothing the light
+    reaches reflects. The pre-render step said so with an error from deep inside (an empty
+    array met a scalar); now it warns and the image is Mitsuba's direct light."""
+    d = {"type": "scene", "sensor": sensor(16, origin=(0, 0.2, 2.0), target=(0, 0.5, 0)),
+         "box": {"type": "cube", "bsdf": diffuse([0.8, 0.8, 0.8]), "to_world": T().scale(0.1)},
+         "ceiling": {"type": "rectangle", "bsdf": diffuse([0.5, 0.5, 0.5]),
+                     "to_world": T().translate([0, 1.5, 0]).rotate([1, 0, 0], 90).scale(4.0)},
+         "light": {"type": "directional", "direction": [0.3, -1.0, 0.2], "irradiance": {"type": "rgb", "value": 3.0}}}
+    with _sgreflect_log() as records:
+        img = render(d, {"type": "sgreflect", "direct": False}, spp=1)
+    assert any("no reflector is lit" in r.getMessage() and r.levelno == logging.WARNING for r in records)
+    assert np.all(img == 0)
+    full = render(d, {"type": "sgreflect"}, spp=16)
+    direct = render(d, {"type": "direct"}, spp=16)
+    assert np.allclose(full, direct, atol=1e-6)
+
+
+def test_a_reflector_wholly_behind_the_receivers_tangent_plane_sends_it_nothing():
+    """A GGX 0.2 floor seen at grazing and a lit diffuse card standing wholly below its plane,
+    where the floor's lobes point: the floor's BRDF is 0 below its horizon, and the floor is
+    unlit, so there is no one-bounce light at all. Brute force took light from the card (the SG
+    integral over it counts the lobes' tails below the horizon, and the one direction its smooth
+    factors are taken in lay above it), the tree did not (its nodes' boxes lay behind the plane):
+    the same triangles in both now."""
+    d = {"type": "scene", "sensor": sensor(24, origin=(0, 0.35, 3.0), target=(0, 0, -1.0), fov=30),
+         "floor": {"type": "rectangle", "bsdf": rough_conductor(0.2, "ggx"),
+                   "to_world": T().rotate([1, 0, 0], -90)},
+         "card": {"type": "rectangle", "bsdf": diffuse([0.8, 0.8, 0.8]),
+                  "to_world": T().translate([0, -0.35, -1.3]).scale([1.0, 0.3, 1])},
+         "light": {"type": "point", "position": [0.0, -0.3, 0.2], "intensity": {"type": "rgb", "value": 3.0}}}
+    for tree_threshold in (10 ** 9, 1):
+        img = render(d, {"type": "sgreflect", "direct": False, "receiver_visibility": "none",
+                         "tree_threshold": tree_threshold}, spp=1)
+        assert np.all(img == 0), tree_threshold
+
+
 def test_scene_change_is_picked_up():
     scene = mi.load_dict(plane_and_panel(diffuse([0.8, 0.8, 0.8])))
     integ = mi.load_dict({"type": "sgreflect", "direct": False, "edge_spp": 1})

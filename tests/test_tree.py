@@ -7,7 +7,7 @@ import pytest
 import drjit as dr
 import mitsuba as mi
 
-from conftest import T, diffuse, plane_and_panel, rough_conductor, render, relative_l1, energy_ratio
+from conftest import T, diffuse, plane_and_panel, rough_conductor, render, relative_l1, energy_ratio, sensor
 from mitsuba_sgreflect import compare, tree as reflector_tree, one_bounce, cut, indirect_pass
 
 
@@ -148,53 +148,69 @@ def _columns(a):
     return a.reshape(3, -1).T if a.ndim == 2 and a.shape[0] == 3 else a
 
 
+class _NodesSeen:
+    """The receivers at a scene's pixel centres (visibility off), the tree's inner nodes as they
+    estimate and bound their light there (``cut.node_estimate``), and the exact sum of their
+    triangles' light (``one_bounce.triangle_radiance``): channel means, one value per receiver."""
+
+    def __init__(self, sc, res, **props):
+        self.sc = sc
+        integ = mi.load_dict({"type": "sgreflect", "direct": False, "receiver_visibility": "none", **props})
+        integ.prepare(sc)
+        self.data = data = integ.data
+        self.N = data.stats["triangles"]
+        y, x = np.mgrid[0:res, 0:res]
+        ray, _ = indirect_pass._rays(sc.sensors()[0], x.ravel() + 0.5, y.ravel() + 0.5, (res, res))
+        self.si = sc.ray_intersect(ray)
+        self.rec, self.on = one_bounce.receiver(self.si, data.buffers, self.si.is_valid())
+        self.left, self.right = np.array(data.buffers["node_left"]), np.array(data.buffers["node_right"])
+        self._exact = {}
+
+    def members(self, e):
+        out, stack = [], [e]
+        while stack:
+            q = stack.pop()
+            if q < self.N:
+                out.append(q)
+            else:
+                stack += [self.left[q - self.N], self.right[q - self.N]]
+        return out
+
+    def truth(self, e):
+        """The sum of the exact light of element e's triangles."""
+        total = 0.0
+        for t in self.members(e):
+            if t not in self._exact:
+                self._exact[t] = _columns(one_bounce.triangle_radiance(
+                    self.sc, self.si, self.data, self.rec, dr.opaque(mi.UInt32, int(t)), self.on, 3, "none"))
+            total = total + self._exact[t]
+        return total.mean(axis=1)
+
+    def estimate(self, e):
+        """(estimate, lower bound, upper bound) of inner node e."""
+        return tuple(_columns(a).mean(axis=1) for a in cut.node_estimate(
+            self.sc, self.si, self.data, self.rec, dr.opaque(mi.UInt32, int(e)), self.on, "none")[:3])
+
+
 def test_error_bound_encloses_the_sum_over_the_node():
     """lo <= sum of the exact values of the node's triangles <= hi (bounds ignore visibility), and
     the bound is tight enough for the cut to stop: its width is at the median about twice the
     node's light (measured 2.08; 4.59 when the stretched lobes were bounded over every azimuth and
     the solid angle by A / d_min^2, which made the cut about twice as long on the shipped scenes)."""
-    sc = _ball_scene(16)
-    integ = mi.load_dict({"type": "sgreflect", "direct": False, "receiver_visibility": "none"})
-    integ.prepare(sc)
-    data = integ.data
-    N = data.stats["triangles"]
-    assert data.stats["tree_nodes"] > 1000
-    y, x = np.mgrid[0:16, 0:16]
-    ray, _ = indirect_pass._rays(sc.sensors()[0], x.ravel() + 0.5, y.ravel() + 0.5, (16, 16))
-    si = sc.ray_intersect(ray)
-    rec, on = one_bounce.receiver(si, data.buffers, si.is_valid())
-    left, right = np.array(data.buffers["node_left"]), np.array(data.buffers["node_right"])
-
-    def members(e):
-        out, stack = [], [e]
-        while stack:
-            q = stack.pop()
-            if q < N:
-                out.append(q)
-            else:
-                stack += [left[q - N], right[q - N]]
-        return out
-
-    exact = {}
-    def value(t):
-        if t not in exact:
-            exact[t] = _columns(one_bounce.triangle_radiance(sc, si, data, rec, dr.opaque(mi.UInt32, int(t)), on,
-                                                             3, "none"))
-        return exact[t]
-
+    seen = _NodesSeen(_ball_scene(16), 16)
+    N = seen.N
+    assert seen.data.stats["tree_nodes"] > 1000
     rng = np.random.default_rng(0)
     checked, inside, width = 0, 0, []
-    for e in N + rng.permutation(data.stats["tree_nodes"]):
-        m = members(int(e))
-        if len(m) > 48:
+    for e in N + rng.permutation(seen.data.stats["tree_nodes"]):
+        if len(seen.members(int(e))) > 48:
             continue
-        truth = sum(value(t) for t in m).mean(axis=1)
-        est, lo, hi = (_columns(a).mean(axis=1) for a in
-                       cut.node_estimate(sc, si, data, rec, dr.opaque(mi.UInt32, int(e)), on, "none")[:3])
+        truth = seen.truth(int(e))
+        est, lo, hi = seen.estimate(e)
         lit = truth > 1e-6
         checked += int(lit.sum())
         inside += int((lit & (lo <= truth * 1.01) & (truth <= hi * 1.01)).sum())
-        width += list(((hi - lo) / truth)[lit])
+        width += list((hi - lo)[lit] / truth[lit])
         assert np.all((lo <= est + 1e-7) & (est <= hi + 1e-7))
         if checked > 1500:
             break
@@ -347,3 +363,40 @@ def test_with_the_direct_light_in_the_image_the_cut_is_held_to_the_full_radiance
     print(f"cut sizes {sizes_full[seen].mean():.1f} against {sizes_indirect[seen].mean():.1f}; "
           f"rel L1 against brute force of the full image {error:.4f}")
     assert error < 0.01
+
+
+def _box_under_a_ceiling():
+    """A diffuse box (one mesh of 12 triangles) lit from above, its top bright and its sides
+    dim, and a diffuse ceiling 1.4 above it that the camera sees from below."""
+    return mi.load_dict({
+        "type": "scene",
+        "sensor": sensor(12, origin=(0, 0.2, 2.0), target=(0, 1.5, 0), fov=40),
+        "box": {"type": "cube", "bsdf": diffuse([0.8, 0.8, 0.8]), "to_world": T().scale(0.1)},
+        "ceiling": {"type": "rectangle", "bsdf": diffuse([0.5, 0.5, 0.5]),
+                    "to_world": T().translate([0, 1.5, 0]).rotate([1, 0, 0], 90).scale(2.0)},
+        "light": {"type": "point", "position": [0.3, 0.6, 0.2], "intensity": {"type": "rgb", "value": 2.0}}})
+
+
+def test_a_node_of_differently_lit_faces_weighs_them_by_their_projected_area():
+    """A node's diffuse light is the sum over its members of radiance x projected solid angle,
+    to first order the node's radiance-weighted area vector (``tree.node_radiant_vectors``)
+    toward the receiver. The node's mean radiance times its projected solid angle weighs the
+    members by area instead: seen from above, a box's bright top counted as dim as its sides,
+    and the whole box, whose area vector is 0, brought nothing. Every inner node of the box's
+    tree at every receiver it lights, against the exact sum of its triangles: measured, the
+    error weighted by the light 0.049 (0.22 by the mean radiance), its 75th percentile 0.072
+    (0.31)."""
+    seen = _NodesSeen(_box_under_a_ceiling(), 12, tree_threshold=8, effects="diffuse_diffuse")
+    error, light = [], []
+    for e in range(seen.N, seen.N + seen.data.stats["tree_nodes"]):
+        truth = seen.truth(e)
+        est, _, _ = seen.estimate(e)
+        lit = truth > 1e-3 * truth.max()
+        error += list(np.abs(est - truth)[lit])
+        light += list(truth[lit])
+    error, light = np.array(error), np.array(light)
+    print(f"{len(light)} (node, receiver) pairs: error weighted by the light {error.sum() / light.sum():.4f}, "
+          f"75th percentile of the relative error {np.percentile(error / light, 75):.4f}")
+    assert len(light) > 1000
+    assert error.sum() / light.sum() < 0.1
+    assert np.percentile(error / light, 75) < 0.15
