@@ -230,6 +230,18 @@ def facing_any_light(scene, tris, twosided, delta_facing=False):
     return lit.reshape(len(tris), 4).any(axis=1)
 
 
+def incidence_cosine(points, normals, emitters):
+    """(N,) smallest |cos| between each normal (N, 3) and the direction from its point (N, 3) to
+    each of `emitters` (toward an area light's centre; 1 where there are no points or lights)."""
+    cos = np.ones(len(points))
+    if len(points) == 0:
+        return cos
+    for e in emitters:
+        ds, _ = sample_emitter(e, points, normals, np.array([[0.5, 0.5]]))
+        cos = np.minimum(cos, np.abs(np.einsum('ij,ij->i', normals, _rows(ds.d, len(points)))))
+    return cos
+
+
 def _rows(v, n):
     """A Dr.Jit 3-vector (possibly of width 1) as an (n, 3) float64 array."""
     a = np.asarray(v.numpy(), np.float64).reshape(3, -1).T

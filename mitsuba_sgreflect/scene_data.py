@@ -188,7 +188,7 @@ def prepare(scene, settings: Settings) -> SceneData:
     # Triangles that send out no diffuse light are skipped by the diffuse loop.
     lit = refl.diffuse.reshape(len(tris), -1).max(axis=1) > 0
     if not lit.any() and not len(refl.lobe_triangle):
-        _warn_once(warned, "sgreflect: no reflector is lit (every surface a light reaches is in shadow or "
+        _warn_once(warned, "no reflector is lit (every surface a light reaches is in shadow or "
                            "faces away from it): there is no one-bounce light, the image is the direct light")
 
     # 4. Effects.
@@ -407,19 +407,6 @@ def _light_distance(scene, centroids, emitters):
     return d
 
 
-def _incidence_cosine(points, normals, emitters):
-    """(N,) smallest |cos| between each normal and the direction from its point to a light
-    (toward an area light's centre; 1 where there are no points or lights)."""
-    cos = np.ones(len(points))
-    if len(points) == 0:
-        return cos
-    for e in emitters:
-        ds, _ = lights.sample_emitter(e, points, normals, np.array([[0.5, 0.5]]))
-        d = np.asarray(ds.d.numpy(), np.float64).reshape(3, -1).T
-        cos = np.minimum(cos, np.abs(np.einsum('ij,ij->i', normals, np.broadcast_to(d, points.shape))))
-    return cos
-
-
 def _nearest_glossy_partner(scene, tris, glossy, both_sides):
     """(N,) distance from each triangle's centroid to the nearest surface it exchanges glossy
     light with: any surface facing it where the triangle is `glossy` (N,), else a glossy one (a
@@ -593,7 +580,7 @@ def _subdivide_near_glossy_partners(scene, tris, tri_mat, table, settings, warne
 def _split_at_grazing_incidence(tris, tri_mat, table, emitters, settings, warned, budget):
     """Split the glossy triangles on curved surfaces (`tri_mat`: their material rows of `table`)
     until their vertex normals differ by at most GRAZING_SPREAD times the cosine of the light's
-    incidence (``Triangles.normal_spread``, ``_incidence_cosine``), to at most `budget`
+    incidence (``Triangles.normal_spread``, ``lights.incidence_cosine``), to at most `budget`
     triangles; returns the triangles and the index of the input triangle each comes from."""
     glossy = table['specular'][tri_mat].max(axis=1) > 0
 
@@ -601,7 +588,7 @@ def _split_at_grazing_incidence(tris, tri_mat, table, emitters, settings, warned
         edge = np.full(len(cur), np.inf)
         spread = np.where(glossy[src], cur.normal_spread, 0.0)
         curved = np.nonzero(spread > 0)[0]
-        cos = _incidence_cosine(cur.centroids[curved], cur.shading_normals[curved], emitters)
+        cos = lights.incidence_cosine(cur.centroids[curved], cur.shading_normals[curved], emitters)
         # the normals' spread shrinks with the edge: the edge at which it is the allowed one
         edge[curved] = cur.max_edge[curved] * GRAZING_SPREAD * np.maximum(cos, COS_GRAZING_MIN) / spread[curved]
         return edge
