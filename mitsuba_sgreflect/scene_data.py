@@ -221,7 +221,7 @@ def prepare(scene, settings: Settings) -> SceneData:
     diag = _scene_diagonal(scene)
     tree = reflector_tree.build(tris.vertices[order], np.where(in_tree[order], tri_group[order], -1 - np.arange(N)),
                                 settings.tree_threshold, TREE_NORMAL_SCALE * diag, sn[order])
-    radiance = reflector_tree.node_radiance(tree, refl.diffuse[order])
+    radiance_range = reflector_tree.node_radiance_range(tree, refl.diffuse[order])
     radiant = reflector_tree.node_radiant_vectors(tree, refl.diffuse[order])
     lobes = reflector_tree.node_lobes(tree, amplitude, axis, sharpness, stretch, iso)
     build_s = time.perf_counter() - timer
@@ -253,7 +253,8 @@ def prepare(scene, settings: Settings) -> SceneData:
             b[f'lobe_deviation{k}'] = f32(deviation[:, :, k].reshape(-1, 3))
     # per element (triangles, then inner nodes)
     for side, name in enumerate(('front', 'back')):
-        for stat, values in zip(('', '_lo', '_hi'), radiance):
+        b[f'radiance_{name}'] = f32(refl.diffuse[order][:, side])   # the triangles' own
+        for stat, values in zip(('_lo', '_hi'), radiance_range):
             b[f'radiance_{name}{stat}'] = f32(values[:, side])
     for name in ('axis', 'sharpness', 'amplitude', 'amplitude_lo', 'amplitude_hi', 'sharpness_lo',
                  'sharpness_hi', 'stretch', 'stretch_lo', 'stretch_hi', 'cone'):

@@ -14,7 +14,7 @@ Node statistics are then combined bottom-up from the children (`combine`): area,
 centre, area vector sum(A n), bounding box, positional covariance (the triangles' own extent
 included), normal cone (holding the face and shading normals), and the member nearest the centre
 (the node's representative). Radiance and reflected lobes are aggregated the same way by
-`node_radiance`, `node_radiant_vectors` and `node_lobes`.
+`node_radiance_range`, `node_radiant_vectors` and `node_lobes`.
 """
 from dataclasses import dataclass
 
@@ -236,19 +236,16 @@ def combine(tree):
         tree.representative[e] = rep[np.arange(len(e)), np.argmin(dist, axis=1)]
 
 
-def node_radiance(tree, radiance):
-    """Area-weighted mean, min and max over each element of per-triangle values (N, ...):
-    three (E, ...) arrays whose first N rows are the triangles' own values."""
-    N, E = tree.n_triangles, len(tree.area)
-    per_area = tree.area.reshape((-1,) + (1,) * (radiance.ndim - 1))
-    total, lo, hi = (np.zeros((E,) + radiance.shape[1:]) for _ in range(3))
-    total[:N] = radiance * per_area[:N]
-    lo[:N] = hi[:N] = radiance
+def node_radiance_range(tree, radiance):
+    """Smallest and largest per-triangle values (N, ...) over each element's members: two
+    (E, ...) arrays whose first N rows are the triangles' own values."""
+    E = len(tree.area)
+    lo, hi = (np.zeros((E,) + radiance.shape[1:]) for _ in range(2))
+    lo[:tree.n_triangles] = hi[:tree.n_triangles] = radiance
     for e, ch in tree.levels():
-        total[e] = total[ch].sum(axis=1)
         lo[e] = lo[ch].min(axis=1)
         hi[e] = hi[ch].max(axis=1)
-    return total / per_area, lo, hi
+    return lo, hi
 
 
 def node_radiant_vectors(tree, radiance):

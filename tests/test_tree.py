@@ -95,13 +95,13 @@ def test_normal_cones_hold_the_shading_normals():
     assert outside > 0.5 * tree.n_nodes      # the face-normal cones alone would not hold them
 
 
-def test_node_radiance_and_lobes_aggregate_their_members():
+def test_node_radiance_ranges_and_lobes_aggregate_their_members():
     rng = np.random.default_rng(4)
     V, groups = _soup(rng, [400])
     tree = reflector_tree.build(V, groups, threshold=200, normal_scale=0.5)
     N, S = len(V), 2
     radiance = rng.uniform(0, 1, (N, 2, 3))
-    mean, lo, hi = reflector_tree.node_radiance(tree, radiance)
+    lo, hi = reflector_tree.node_radiance_range(tree, radiance)
     axis = rng.normal(size=(N, S, 3)) * 0.1 + [0, 1, 0]
     axis /= np.linalg.norm(axis, axis=2, keepdims=True)
     sharp = rng.uniform(5, 500, (N, S))
@@ -111,7 +111,6 @@ def test_node_radiance_and_lobes_aggregate_their_members():
     for e in N + rng.choice(tree.n_nodes, 30, replace=False):
         m = tree.members(e)
         A = tree.area[m]
-        assert np.allclose(mean[e], np.einsum('n,nij->ij', A, radiance[m]) / A.sum())
         assert np.allclose(lo[e], radiance[m].min(0)) and np.allclose(hi[e], radiance[m].max(0))
         for s in range(S):
             present = amp[m, s].max(axis=1) > 0
