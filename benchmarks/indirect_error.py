@@ -13,8 +13,9 @@ also where that rel MSE sits: the share of it in the worst 1 % of pixels, and th
 pixels (row, column, the reference's indirect light and sgreflect's, channel means).
 
 A variant is a comma list of NAME=VALUE: integrator properties (``cut_error=0.05``), or
-upper-case constants of ``mitsuba_sgreflect.scene_data`` (``SHADOW_SPLIT_LEVELS_HARD=3``), set
-for that variant only; ``defaults`` is the integrator as it is.
+upper-case constants of ``mitsuba_sgreflect.scene_data`` (``SHADOW_SPLIT_LEVELS_HARD=3``) or
+``mitsuba_sgreflect.indirect_pass`` (``SHARP_LIGHT=1e30``), set for that variant only;
+``defaults`` is the integrator as it is.
 
 Run from the repository root:
     .venv/bin/python benchmarks/indirect_error.py scenes/glossy_ring.xml defaults PARTLY_LIT=2 SHADOW_SPLIT_LEVELS_HARD=3
@@ -26,11 +27,13 @@ import numpy as np
 
 mi.set_variant("llvm_ad_rgb")
 import mitsuba_sgreflect  # noqa: E402,F401  (registers the 'sgreflect' integrator)
-from mitsuba_sgreflect import compare, scene_data  # noqa: E402
+from mitsuba_sgreflect import compare, indirect_pass, scene_data  # noqa: E402
+
+CONSTANTS = (scene_data, indirect_pass)    # the modules whose upper-case constants a variant may set
 
 
 def parse_variant(text):
-    """'a=1,B=2.5' -> (integrator properties, scene_data constants)."""
+    """'a=1,B=2.5' -> (integrator properties, {name: (module, value)} of CONSTANTS' constants)."""
     props, consts = {}, {}
     for item in filter(None, text.split(",")):
         if item == "defaults":
@@ -46,9 +49,10 @@ def parse_variant(text):
                 except ValueError:
                     pass
         if name.isupper():
-            if not hasattr(scene_data, name):
-                raise SystemExit(f"scene_data has no constant {name}")
-            consts[name] = value
+            module = next((m for m in CONSTANTS if hasattr(m, name)), None)
+            if module is None:
+                raise SystemExit(f"neither scene_data nor indirect_pass has a constant {name}")
+            consts[name] = (module, value)
         else:
             props[name] = value
     return props, consts
@@ -67,9 +71,9 @@ def main():
     truth = full - direct
     for text in args.variants:
         props, consts = parse_variant(text)
-        saved = {name: getattr(scene_data, name) for name in consts}
-        for name, value in consts.items():
-            setattr(scene_data, name, value)
+        saved = {name: (module, getattr(module, name)) for name, (module, _) in consts.items()}
+        for name, (module, value) in consts.items():
+            setattr(module, name, value)
         try:
             scene = compare.load_scene(args.scene, {})
             whole = mi.load_dict({"type": "sgreflect", **props})
@@ -77,8 +81,8 @@ def main():
             ours = renders[-1][0] - compare.direct_pass(scene, whole.properties(), 1)
             triangles = whole.data.stats["triangles"]
         finally:
-            for name, value in saved.items():
-                setattr(scene_data, name, value)
+            for name, (module, value) in saved.items():
+                setattr(module, name, value)
         rel_mse = compare.relative_mse(direct + ours, full)
         print(f"{text:48s} triangles {triangles:6d}  warm {min(t for _, t in renders[1:]):6.2f} s  "
               f"indirect rel L1 {compare.relative_l1(ours, truth):.4f}  energy {ours.sum() / truth.sum():.4f}  "
