@@ -5,6 +5,8 @@ sample, so sampling every pixel as often as Mitsuba's Monte Carlo direct pass wo
 of the work. Instead each pixel is shaded once at its centre; pixels whose 4-neighbours see
 another shape, a crease (normals apart by more than ~25 degrees) or the background get the mean
 of a k x k grid of sub-pixel samples (k^2 = ``edge_spp``), the box-filtered value of the pixel.
+So do the pixels where the light itself is not smooth (``sharp_light_pixels``: a caustic's
+edge, the floor next to a reflector standing on it); their sub-samples are shaded.
 A sub-sample only finds its first hit; its light is interpolated from the shaded pixel centres
 around it on the same piece of surface, and only where there is none (a feature thinner than a
 pixel, a surface seen at a grazing angle or strongly curved) is it shaded, one per cell of a
@@ -49,6 +51,16 @@ BORROW_REACH = 1.5
 #: curved surface changes with the normal (at 24 x 24 a cylinder's rel L1 0.166 -> 0.208 when the
 #: crease's 25 degrees were allowed).
 BORROW_COS = 0.99
+#: A pixel where the one-bounce light at the pixel centres bends by more than this fraction of
+#: its total light (``sharp_light_pixels``) is supersampled as an edge pixel, its sub-samples
+#: shaded: the light's sharp edges (a caustic's, the floor's next to a reflector standing on it)
+#: are not box-filtered by one centre.
+SHARP_LIGHT = 0.1
+#: ... with this many per axis of its sub-samples shaded (``_edge_samples``).
+SHARP_PER_AXIS = 2
+#: The bend is measured against at least this fraction of the image's median total light over
+#: its lit pixels: in the dark, a bend of little light is no error worth shading.
+SHARP_LIGHT_FLOOR = 0.1
 #: The sub-samples of an edge pixel that no centre lights are shaded on at most this many per
 #: axis: each cell of a SHADED_PER_AXIS^2 grid over the pixel shades one on each surface, and
 #: the others there copy it. The rest of ``edge_spp`` only measures the surfaces' shares, which
@@ -140,23 +152,58 @@ def shape_mask(scene, shape_id):
                          scene.sensors()[0]) > 0
 
 
+def _neighbour_pairs(shape):
+    """Index pairs (a, b) of every two 4-neighbouring pixels of an (h, w, ...) array."""
+    for axis in (0, 1):
+        a, b = [slice(None)] * 2, [slice(None)] * 2
+        a[axis], b[axis] = slice(1, None), slice(None, -1)
+        yield tuple(a), tuple(b)
+
+
+def _same_surface(shape, normal, a, b):
+    """Whether the pixel centres a and b (``_neighbour_pairs``) see the same shape, not across a crease."""
+    return (shape[a] == shape[b]) & (np.einsum('...j,...j->...', normal[a], normal[b]) >= CREASE_COS)
+
+
 def edge_pixels(shape, normal):
     """(h, w) bool: pixels whose 4-neighbourhood holds another shape id (the background,
     0xFFFFFFFF, included) or a crease."""
     edge = np.zeros(shape.shape, bool)
-    for axis in (0, 1):
-        a = [slice(None)] * 2
-        b = [slice(None)] * 2
-        a[axis], b[axis] = slice(1, None), slice(None, -1)
-        a, b = tuple(a), tuple(b)
-        crease = (shape[a] != 0xFFFFFFFF) & (np.einsum('...j,...j->...', normal[a], normal[b]) < CREASE_COS)
-        diff = (shape[a] != shape[b]) | crease
+    for a, b in _neighbour_pairs(shape):
+        diff = ~_same_surface(shape, normal, a, b) & ((shape[a] != 0xFFFFFFFF) | (shape[b] != 0xFFFFFFFF))
         edge[a] |= diff
         edge[b] |= diff
     return edge
 
 
-def render(shade_fn, surface_fn, sensor, edge_spp, shared=None, texture_fn=None):
+def sharp_light_pixels(light, total, shape, normal, texture=None):
+    """(h, w) bool: pixels where the one-bounce light `light` (h, w, 3) at the centres bends by
+    more than SHARP_LIGHT times the mean `total` light (h, w, 3: direct plus one-bounce) of the
+    three centres (at least SHARP_LIGHT_FLOOR times the image's median), colour channels
+    averaged: |L(i - 1) - 2 L(i) + L(i + 1)| along a row or a column, the three centres on one
+    surface. That is a caustic's or an indirect shadow's sharp edge, or the light
+    next to a contact, which the centre alone does not box-filter; the centre of a pixel the
+    light crosses linearly is its box-filtered value. texture: None, or the centres' texture
+    factors (h, w, 6) (``pixel_textures``): both lights are divided by the colour factor (the
+    diffuse one where the diffuse colour is textured, else the specular one), so that a
+    texture's edge, whose pixel mean the centre already holds, is not taken for the light's."""
+    L, T = light.mean(axis=2), total.mean(axis=2)
+    if texture is not None:
+        diffuse, specular = texture[..., :3].mean(axis=2), texture[..., 3:].mean(axis=2)
+        colour = np.maximum(np.where(np.abs(diffuse - 1.0) > 1e-6, diffuse, specular), 1e-3)
+        L, T = L / colour, T / colour
+    floor = SHARP_LIGHT_FLOOR * np.median(T[T > 0]) if (T > 0).any() else 0.0
+    sharp = np.zeros(shape.shape, bool)
+    for axis in (0, 1):
+        m, a, b = [[slice(None)] * 2 for _ in range(3)]
+        m[axis], a[axis], b[axis] = slice(1, -1), slice(None, -2), slice(2, None)
+        m, a, b = tuple(m), tuple(a), tuple(b)
+        sharp[m] |= (_same_surface(shape, normal, m, a) & _same_surface(shape, normal, m, b)
+                     & (np.abs(L[a] - 2.0 * L[m] + L[b]) > SHARP_LIGHT * np.maximum((T[a] + T[m] + T[b]) / 3.0, floor)))
+    return sharp
+
+
+def render(shade_fn, surface_fn, sensor, edge_spp, shared=None, texture_fn=None, direct=None):
     """The indirect image (h, w, 3) as numpy float32; non-finite pixels are reported and set to 0.
 
     shade_fn(ray, cuts, texture) -> Color3f radiance for a wavefront of rays, cuts being None
@@ -169,22 +216,28 @@ def render(shade_fn, surface_fn, sensor, edge_spp, shared=None, texture_fn=None)
     texture_fn: None (no textured receiver), or texture_fn(ray) -> surface_fn's values and the
     factors on the colours of the rays' first hits (``one_bounce.receiver_texture``): the pixel
     centres are then shaded with them averaged over each pixel (``pixel_textures``).
+    direct: None, or the direct image (h, w, 3) the one-bounce light is added to; the bend
+    that makes a pixel supersampled is measured against their sum (``sharp_light_pixels``).
     """
     w, h = (int(v) for v in sensor.film().crop_size())
     y, x = (a.ravel() for a in np.mgrid[0:h, 0:w])
     sid, n, p = _surfaces(surface_fn, sensor, x + 0.5, y + 0.5, (w, h))
     tex = None if texture_fn is None else pixel_textures(texture_fn, sensor, sid, n, p)
+    points = None                               # the cut points' cuts (``SharedCutPass``)
     if shared is None or min(w, h) < 2:       # a grid needs two cut points per axis
         L = _shade(shade_fn, sensor, x + 0.5, y + 0.5, (w, h), texture=tex)
     else:
-        L = shared.render(shade_fn, sensor, sid, n, p, tex)
+        L, points = shared.render(shade_fn, sensor, sid, n, p, tex)
     centres = (L.reshape(h, w, 3), sid.reshape(h, w), n.reshape(h, w, 3), p.reshape(h, w, 3))
     img = centres[0].copy()
     k = int(round(np.sqrt(max(edge_spp, 1))))
-    edge = edge_pixels(centres[1], centres[2])
+    total = img if direct is None else img + direct
+    sharp = sharp_light_pixels(img, total, centres[1], centres[2], None if tex is None else tex.reshape(h, w, 6))
+    edge = edge_pixels(centres[1], centres[2]) | sharp
     sub_samples = None                          # (edge, samples) for ``reconstruct``
     if k > 1 and edge.any():
-        values, px, py = _edge_samples(shade_fn, surface_fn, sensor, centres, edge, k, shared)
+        values, px, py = _edge_samples(shade_fn, surface_fn, sensor, centres, edge, sharp, k, shared, points,
+                                       None if tex is None else (texture_fn, tex.reshape(h, w, 6)))
         img[edge] = values.mean(axis=1)         # a non-finite sub-sample is reported with its pixel below
         sub_samples = (edge, (np.where(np.isfinite(values), values, 0.0).reshape(-1, 3), px, py, k))
     bad = ~np.isfinite(img).all(axis=2)
@@ -260,7 +313,7 @@ def reconstruct(img, rfilter, edge=None, samples=None):
     return out
 
 
-def _edge_samples(shade_fn, surface_fn, sensor, centres, edge, k, shared=None):
+def _edge_samples(shade_fn, surface_fn, sensor, centres, edge, sharp, k, shared=None, points=None, textures=None):
     """(values (m, k^2, 3), film positions px, py (m k^2,) in pixels): the k x k sub-samples of
     each of the m `edge` pixels (their mean is the pixel's box-filtered light).
 
@@ -272,13 +325,22 @@ def _edge_samples(shade_fn, surface_fn, sensor, centres, edge, k, shared=None):
     own than BORROW_COS, do not count (a surface seen at a grazing angle, where one pixel spans
     much of it: the ceiling of a box at its crease with the back wall got 1.5x its light; a
     curved glossy surface). The sub-samples with no such centre around them (a feature thinner
-    than a pixel, a grazing or strongly curved surface) are shaded, one in each cell of a
-    SHADED_PER_AXIS^2 grid over the pixel and on each surface there; the others in the cell copy
-    it (with 8 x 8 sub-samples the Cornell box's indirect pass took 48 s shading each of them,
-    26 s so, at the same error). With a ``SharedCutPass`` the shaded sub-samples of a pixel on
-    one shape share cuts (``SharedCutPass.shade_lone``).
+    than a pixel, a grazing or strongly curved surface) are shaded on a SHADED_PER_AXIS^2 grid
+    of cells over the pixel: the mean position of a cell's such sub-samples is shaded and those
+    on its surface copy it; one on another surface is shaded itself (with 8 x 8 sub-samples the
+    Cornell box's indirect pass took 48 s shading each of them, 26 s so, at the same error). The
+    mean position, not the cell's first such sub-sample: that one lies off their middle toward
+    the pixel's corner, which put the shaded floor pixels next to the GGX triangle's contact up
+    to 16 % off.
+    With a ``SharedCutPass`` the shaded points merge the cut points' cuts where they may, or
+    share cuts within their pixel (``SharedCutPass.shade_lone``; points: the ``PointCuts`` of its
+    ``render``).
     centres: (light (h, w, 3), shape id (h, w), normal (h, w, 3), position (h, w, 3)) at the
-    pixel centres."""
+    pixel centres; sharp: (h, w) bool, the pixels around whose centres the light is not smooth
+    (``sharp_light_pixels``): their sub-samples are all shaded so, and no sub-sample takes light
+    from their centres. textures: None (no textured receiver), or (``render``'s texture_fn, the
+    centres' texture factors (h, w, 6)): the shaded points in a sharp pixel on its centre's
+    surface take the pixel's mean colour, as its centre does, the others their own."""
     light, sid, n, p = centres
     h, w = sid.shape
     ey, ex = np.nonzero(edge)
@@ -295,32 +357,60 @@ def _edge_samples(shade_fn, surface_fn, sensor, centres, edge, k, shared=None):
             cx, cy = np.clip(x0 + dx, 0, w - 1), np.clip(y0 + dy, 0, h - 1)
             wgt = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy)
             near = np.linalg.norm(p[cy, cx] - s_p, axis=1) <= reach
-            wgt = wgt * near * cut_points.same_surface(s_sid, s_n, s_p, sid[cy, cx], n[cy, cx], p[cy, cx],
-                                                       BORROW_COS)
+            wgt = wgt * near * ~sharp[cy, cx] * cut_points.same_surface(s_sid, s_n, s_p, sid[cy, cx], n[cy, cx],
+                                                                        p[cy, cx], BORROW_COS)
             value += wgt[:, None] * light[cy, cx]
             weight += wgt
     held = weight > 0
     value[held] /= weight[held, None]
+    held &= ~np.repeat(sharp[ey, ex], k * k)
     lone = np.nonzero(~held & (s_sid != 0xFFFFFFFF))[0]
     if len(lone):
-        # one shaded sub-sample per cell of a SHADED_PER_AXIS grid over the pixel, on each surface
-        j = lone % (k * k)
-        c = min(k, SHADED_PER_AXIS)
-        cell = (lone // (k * k)) * c * c + (j // k * c // k) * c + (j % k * c // k)
-        _, first, group = np.unique(cell, return_index=True, return_inverse=True)
-        rep = lone[first][group]
-        own = (rep == lone) | ~cut_points.same_surface(s_sid[lone], s_n[lone], s_p[lone], s_sid[rep], s_n[rep],
-                                                       s_p[rep], BORROW_COS)
-        shaded = lone[own]
+        # in each cell of a c x c grid over the pixel (c: SHADED_PER_AXIS, SHARP_PER_AXIS in a
+        # sharp pixel) the mean position of its lone sub-samples is shaded, and those on its
+        # surface copy it; the others are shaded themselves
+        j, pixel = lone % (k * k), lone // (k * k)
+        c = np.minimum(k, np.where(sharp[ey, ex], SHARP_PER_AXIS, SHADED_PER_AXIS))[pixel]
+        S = SHADED_PER_AXIS
+        cells, cell = np.unique(pixel * S * S + (j // k * c // k) * S + (j % k * c // k), return_inverse=True)
+        count = np.bincount(cell)
+        cx, cy = (np.bincount(cell, weights=v[lone]) / count for v in (px, py))
+        c_sid, c_n, c_p = _surfaces(surface_fn, sensor, cx, cy, (w, h))
+        copies = cut_points.same_surface(s_sid[lone], s_n[lone], s_p[lone], c_sid[cell], c_n[cell], c_p[cell],
+                                         BORROW_COS)
+        used = np.unique(cell[copies])
+        own = lone[~copies]
+        at = lambda a, b: np.concatenate([a[used], b[own]])
+        qx, qy, q_sid, q_n, q_p = at(cx, px), at(cy, py), at(c_sid, s_sid), at(c_n, s_n), at(c_p, s_p)
+        q_pixel = np.concatenate([cells[used] // (S * S), pixel[~copies]])
+        q_tex = None if textures is None else _sub_sample_textures(textures, sensor, qx, qy, q_pixel,
+                                                                   (ey, ex), sharp, (q_sid, q_n, q_p), centres)
         if shared is None:
-            value[shaded] = _shade(shade_fn, sensor, px[shaded], py[shaded], (w, h))
+            shaded = _shade(shade_fn, sensor, qx, qy, (w, h), texture=q_tex)
         else:
-            group = (shaded // (k * k)).astype(np.int64) << 32 | s_sid[shaded]
-            value[shaded] = shared.shade_lone(shade_fn, sensor, px[shaded], py[shaded], (w, h), group,
-                                              s_sid[shaded], s_n[shaded], s_p[shaded])
-        copy = lone[~own]
-        value[copy] = value[rep[~own]]
+            group = q_pixel.astype(np.int64) << 32 | q_sid
+            shaded = shared.shade_lone(shade_fn, sensor, qx, qy, (w, h), group, q_sid, q_n, q_p, points, q_tex)
+        cell_light = np.zeros((len(cells), 3))
+        cell_light[used] = shaded[:len(used)]
+        value[lone[copies]] = cell_light[cell[copies]]
+        value[own] = shaded[len(used):]
     return value.reshape(len(ex), k * k, 3), px, py
+
+
+def _sub_sample_textures(textures, sensor, qx, qy, q_pixel, edge_yx, sharp, hits, centres):
+    """(m, 6): the texture factors of m shaded sub-samples (film positions qx, qy, in the edge
+    pixels q_pixel, indices into edge_yx = (rows, columns)): their own, or in a `sharp` pixel on
+    its centre's piece of surface (hits: their shape ids, normals, positions) the pixel's mean
+    (textures: ``_edge_samples``'s)."""
+    texture_fn, tex = textures
+    w, h = (int(v) for v in sensor.film().crop_size())
+    *_, d, s = _surfaces(texture_fn, sensor, qx, qy, (w, h))
+    own = np.concatenate([d, s], axis=1)
+    y, x = edge_yx[0][q_pixel], edge_yx[1][q_pixel]
+    _, sid, n, p = centres
+    mean = sharp[y, x] & cut_points.same_surface(*hits, sid[y, x], n[y, x], p[y, x], CREASE_COS)
+    own[mean] = tex[y[mean], x[mean]]
+    return own
 
 
 @dataclass
@@ -336,6 +426,17 @@ class SelectedCuts:
 
 
 @dataclass
+class PointCuts:
+    """The cut points' cuts of a ``SharedCutPass.render``, and their first hits (shape ids (P,),
+    normals, positions (P, 3)), for receivers between them that are no pixel centres."""
+    grid: cut_points.Grid
+    cuts: SelectedCuts
+    sid: np.ndarray
+    n: np.ndarray
+    p: np.ndarray
+
+
+@dataclass
 class SharedCutPass:
     """Pixel centres shaded with cuts selected every ``spacing`` pixels (``cut_points``).
 
@@ -346,8 +447,8 @@ class SharedCutPass:
 
     def render(self, shade_fn, sensor, sid, n, p, texture=None):
         """Light (h w, 3) at the pixel centres, row by row, whose first hits have shape ids sid
-        (h w,), normals n and positions p (h w, 3); texture: None or their receivers' texture
-        factors (h w, 6) (``pixel_textures``)."""
+        (h w,), normals n and positions p (h w, 3), and the ``PointCuts``; texture: None or their
+        receivers' texture factors (h w, 6) (``pixel_textures``)."""
         rows = lambda i: None if texture is None else texture[i]
         w, h = (int(v) for v in sensor.film().crop_size())
         size = (w, h)
@@ -370,16 +471,34 @@ class SharedCutPass:
         own = rest[~share]
         if len(own):
             img[own] = _shade(shade_fn, sensor, x[own] + 0.5, y[own] + 0.5, size, texture=rows(own))
-        return img
+        return img, PointCuts(grid, cuts, sid[g], n[g], p[g])
 
-    def shade_lone(self, shade_fn, sensor, px, py, size, group, sid, n, p):
-        """Light (m, 3) at receivers that no cut points serve (film positions px, py; shape ids,
-        normals, positions of their first hits sid, n, p), close together within each `group`
+    def shade_lone(self, shade_fn, sensor, px, py, size, group, sid, n, p, points, texture=None):
+        """Light (m, 3) at receivers that are no pixel centres (film positions px, py; shape ids,
+        normals, positions of their first hits sid, n, p; texture: see ``_shade``). Those whose
+        grid triangle's three cut points lie on their own piece of surface merge the cut points'
+        cuts (points: the ``PointCuts`` of ``render``), as the pixel centres between them do; the
+        others share cuts within each `group` (``_shade_groups``)."""
+        rows = lambda i: None if texture is None else texture[i]
+        light = np.zeros((len(px), 3))
+        corners = points.grid.corners(px - 0.5, py - 0.5)
+        near = cut_points.usable(corners, sid, n, p, points.sid, points.n, points.p, CREASE_COS)
+        near &= (points.cuts.counts[corners] > 0).all(axis=1)
+        light[near] = self._merge(shade_fn, sensor, px[near], py[near], size, points.cuts, corners[near], rows(near))
+        far = ~near
+        if far.any():
+            light[far] = self._shade_groups(shade_fn, sensor, px[far], py[far], size, group[far], sid[far], n[far],
+                                            p[far], rows(far))
+        return light
+
+    def _shade_groups(self, shade_fn, sensor, px, py, size, group, sid, n, p, texture=None):
+        """Light (m, 3) at receivers (as ``shade_lone``) close together within each `group`
         (int keys: the shaded sub-samples of one edge pixel on one shape). A group of more than
         LONE_REPRESENTATIVES receivers selects cuts at that many of them, spread over it (the
         first, the middle and the last in their order), and the others merge those cuts where all
         of them lie on their own piece of surface (``cut_points.same_surface``), as the pixels
         between cut points do; the rest select their own."""
+        rows_of = lambda i: None if texture is None else texture[i]
         m, R = len(px), LONE_REPRESENTATIVES
         light = np.zeros((m, 3))
         _, of, count = np.unique(group, return_inverse=True, return_counts=True)   # of: each one's group
@@ -388,7 +507,7 @@ class SharedCutPass:
         big = count > R
         reps = order[start[big, None] + np.round(np.linspace(0.0, 1.0, R)[None, :] * (count[big, None] - 1))
                      .astype(np.int64)].ravel()
-        light[reps], cuts = self._select(shade_fn, sensor, px[reps], py[reps], size)
+        light[reps], cuts = self._select(shade_fn, sensor, px[reps], py[reps], size, rows_of(reps))
         block = np.full(len(count), -1)
         block[big] = np.arange(big.sum())           # a big group's representatives: reps[R b : R b + R]
         rows = block[of][:, None] * R + np.arange(R)[None, :]
@@ -397,10 +516,10 @@ class SharedCutPass:
         c = np.nonzero(~is_rep & (block[of] >= 0))[0]
         ok = cut_points.usable(rows[c], sid[c], n[c], p[c], sid[reps], n[reps], p[reps], BORROW_COS)
         q = c[ok & (cuts.counts[rows[c]] > 0).all(axis=1)]
-        light[q] = self._merge(shade_fn, sensor, px[q], py[q], size, cuts, rows[q])
+        light[q] = self._merge(shade_fn, sensor, px[q], py[q], size, cuts, rows[q], rows_of(q))
         own = np.setdiff1d(np.nonzero(~is_rep)[0], q)
         if len(own):
-            light[own] = _shade(shade_fn, sensor, px[own], py[own], size)
+            light[own] = _shade(shade_fn, sensor, px[own], py[own], size, texture=rows_of(own))
         return light
 
     def _select(self, shade_fn, sensor, px, py, size, texture=None):

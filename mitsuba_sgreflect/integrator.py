@@ -249,7 +249,7 @@ def make_integrator_class():
             ind = indirect_pass.render(
                 lambda ray, cuts, texture: self._shade_indirect(scene, ray, cuts=cuts, texture=texture)[0],
                 lambda ray: self._surface(scene, ray), sensor, self.opts["edge_spp"], self._shared_cut_pass(),
-                texture_fn)
+                texture_fn, None if img is None else np.asarray(img, np.float64)[..., :3])
             if img is None:
                 return mi.TensorXf(ind)
             channels = img.shape[2]

@@ -166,9 +166,13 @@ def test_merged_cuts_refine_where_they_are_too_coarse(monkeypatch):
     """A Beckmann 0.15 floor under a diffuse panel standing on it, 24 x 24: the panel's mirror
     image moves several pixels between cut points, so the corners' cuts refine the panel where
     their lobes fall and not where the pixel's does. Refined where their nodes' bounds exceed
-    MERGE_SLACK thresholds, the merged cuts are within 1 % of brute force (measured 0.0076; a
-    cut per pixel 0.0025); unrefined they were 0.0324 from it, 4 x further than refined."""
+    MERGE_SLACK thresholds, the merged cuts are within 1 % of brute force (measured 0.0099);
+    unrefined they were 0.0388 from it, 4 x further than refined. The pixels where the light is
+    sharp (``indirect_pass.sharp_light_pixels``) are not supersampled here: which they are
+    follows from each render's own light at the centres, and 26 of 576 differed between the cut
+    and brute force."""
     from conftest import plane_and_panel, diffuse, rough_conductor
+    monkeypatch.setattr(indirect_pass, "SHARP_LIGHT", 1e30)
     sc = mi.load_dict(plane_and_panel(diffuse([0.7, 0.7, 0.7]), res=24, floor=rough_conductor(0.15)))
     base = {"type": "sgreflect", "direct": False}
     brute = render(sc, {**base, "cut_error": 0.0}, 1)
@@ -224,22 +228,22 @@ def test_edge_sub_samples_share_cuts_and_agree_with_brute_force(monkeypatch):
 
 
 def test_lone_receivers_merge_the_cuts_of_their_own_groups_representatives(monkeypatch):
-    """``shade_lone``'s bookkeeping: a group of more than three selects cuts at its first, middle
+    """``_shade_groups``'s bookkeeping: a group of more than three selects cuts at its first, middle
     and last receivers, its others merge exactly those three where all three lie on their own
     piece of surface, and the rest (small groups, a representative on another surface) select
     their own."""
-    monkeypatch.setattr(indirect_pass.SharedCutPass, "_select", lambda self, fn, sensor, px, py, size: (
+    monkeypatch.setattr(indirect_pass.SharedCutPass, "_select", lambda self, fn, sensor, px, py, size, texture=None: (
         np.zeros((len(px), 3)), indirect_pass.SelectedCuts(np.arange(len(px), dtype=np.uint32)[:, None],
                                                            np.ones(len(px), np.int64), np.zeros(len(px), np.uint32),
                                                            np.ones(len(px)))))
     used = {}
 
-    def merge(fn, sensor, px, py, size, cuts, rows):
+    def merge(fn, sensor, px, py, size, cuts, rows, texture=None):
         used.update({int(x): sorted(int(v) for v in cuts.ids[r, 0]) for x, r in zip(px, rows)})
         return np.zeros((len(px), 3))
     monkeypatch.setattr(indirect_pass.SharedCutPass, "_merge", staticmethod(merge))
     own = []
-    monkeypatch.setattr(indirect_pass, "_shade", lambda fn, sensor, px, py, size, cuts=None: (
+    monkeypatch.setattr(indirect_pass, "_shade", lambda fn, sensor, px, py, size, cuts=None, texture=None: (
         own.extend(int(x) for x in px), np.zeros((len(px), 3)))[1])
     # receivers 0..11 on the plane z = 0: group 7 holds 0, 2, 4, 6, 8 (8 on a crease: its normal is
     # 45 degrees off), group 3 holds 1, 3, 5, 7, 9, 11, group 5 holds 10
@@ -249,7 +253,7 @@ def test_lone_receivers_merge_the_cuts_of_their_own_groups_representatives(monke
     n = np.tile([0.0, 0.0, 1.0], (m, 1))
     n[8] = [0.0, np.sqrt(0.5), np.sqrt(0.5)]
     p = np.stack([px * 0.01, np.zeros(m), np.zeros(m)], axis=1)
-    indirect_pass.SharedCutPass(4, 8, np.zeros(1, np.int64)).shade_lone(
+    indirect_pass.SharedCutPass(4, 8, np.zeros(1, np.int64))._shade_groups(
         None, None, px, px, (16, 16), group, np.zeros(m, np.uint32), n, p)
     # representatives in the order _select saw them: group 3's (1, 5, 11), then group 7's (0, 4, 8),
     # of which 8 lies across the crease from 2 and 6

@@ -8,8 +8,8 @@ import pytest
 import mitsuba as mi
 
 from mitsuba_sgreflect import geometry, indirect_pass, lobe_energy, reflected_light, scene_data, scene_order
-from conftest import (T, diffuse, energy_ratio, indirect_reference, plane_and_panel, relative_l1,
-                      render, rough_conductor, sensor)
+from conftest import (T, diffuse, energy_ratio, indirect_reference, path_reference, plane_and_panel,
+                      relative_l1, render, rough_conductor, sensor)
 
 LIGHTS = {
     "point": {"type": "point", "position": [0.3, 1.5, 1.2], "intensity": {"type": "rgb", "value": 5.0}},
@@ -40,9 +40,11 @@ def test_direct_agrees_with_path_depth_2():
     assert abs(ours.mean() / ref.mean() - 1) < 0.02
 
 
-def test_full_image_is_direct_plus_indirect():
+def test_full_image_is_direct_plus_indirect(monkeypatch):
     # brute force: with a tree, the cut's threshold counts the direct light where the image holds
-    # it (test_tree.py), so the indirect light alone would be another image
+    # it (test_tree.py), so the indirect light alone would be another image; so does the choice
+    # of the pixels where the light is sharp (indirect_pass.sharp_light_pixels), switched off
+    monkeypatch.setattr(indirect_pass, "SHARP_LIGHT", 1e30)
     scene = mi.load_dict(plane_and_panel(rough_conductor(0.2)))
     brute = {"type": "sgreflect", "tree_threshold": 10 ** 9}
     full = render(scene, brute, spp=8)      # Mitsuba's direct pass + the indirect pass
@@ -796,7 +798,108 @@ def test_edge_pixels_take_each_surfaces_share_shading_only_what_no_centre_sees(t
     # at this slope) from both B centres around them: x = 2.875, 5.125, 5.875
     shaded_per_row = 4 if tilt == 0 else 4 + 3 * 4
     assert rays["shaded"] == 32 + 4 * shaded_per_row
-    assert rays["surfaces"] == 32 + 4 * 4 * spp                           # edge pixels 1, 2, 5, 6 per row
+    # the centres, the sub-samples of edge pixels 1, 2, 5, 6 per row, and the centres of the cells shaded
+    assert rays["surfaces"] == 32 + 4 * 4 * spp + 4 * shaded_per_row
+
+
+@pytest.mark.parametrize("direct", [0.0, 1000.0])
+def test_a_sharp_edge_of_the_light_is_box_filtered_by_shaded_sub_samples(direct):
+    """One plane over an 8 x 4 orthographic film whose light steps from 1 to 10 at film x = 3.3
+    (a caustic's edge) and rises linearly from x = 5: the pixels where the light at the centres
+    bends by more than a tenth of their total light (pixels 2 and 3, |1 - 2 + 10| = 9) are
+    supersampled, their sub-samples shaded at the centres of a SHARP_PER_AXIS^2 grid of cells,
+    so pixel 3 gets its box-filtered light (7.3; its centre alone 10) to within the grid's
+    resolution (half the step over SHARP_PER_AXIS). The
+    ramp's pixels keep their centres (exact there), and under a bright direct light (1000, the
+    total the bend is measured against) nothing is supersampled."""
+    sensor = mi.load_dict({"type": "orthographic",
+                           "film": {"type": "hdrfilm", "width": 8, "height": 4, "rfilter": {"type": "box"}}})
+    film_x = lambda ray: (1.0 - ray.o.x) * 4.0                 # the orthographic film spans x in [1, -1]
+    light = lambda x: dr.select(x < 3.3, 1.0, 10.0) + dr.maximum(x - 5.0, 0.0)
+    shaded = []
+
+    def surface(ray):
+        width = dr.width(ray.o.x)
+        return dr.zeros(mi.UInt32, width), dr.zeros(mi.Vector3f, width) + mi.Vector3f(0, 0, 1), \
+            mi.Point3f(ray.o.x, ray.o.y, 0.0)
+
+    def shade(ray, cuts, texture):
+        shaded.append(dr.width(ray.o.x))
+        return mi.Color3f(light(film_x(ray)))
+    img = indirect_pass.render(shade, surface, sensor, edge_spp=64, direct=np.full((4, 8, 3), direct))[..., 0]
+    assert np.allclose(img, img[0])
+    centres = [1, 1, 1, 10, 10, 10.5, 11.5, 12.5]
+    if direct:
+        assert np.allclose(img[0], centres) and sum(shaded) == 32
+        return
+    c = indirect_pass.SHARP_PER_AXIS
+    cells = 3 + (np.arange(c) + 0.5) / c
+    assert np.allclose(img[0], [1, 1, 1, np.asarray(light(mi.Float(cells))).mean(), 10, 10.5, 11.5, 12.5])
+    box = 0.3 * 1 + 0.7 * 10
+    assert abs(img[0, 3] - box) <= 9 / (2 * c) and abs(img[0, 3] - box) < abs(10 - box)
+    assert sum(shaded) == 32 + 2 * 4 * c * c               # pixels 2 and 3 of each row: c x c cells each
+
+
+@pytest.mark.parametrize("case", ["texture_edge", "fine_texture_under_a_sharp_light"])
+def test_a_textures_detail_is_not_taken_for_the_lights(case):
+    """The film of the test above over a textured plane (its colour factor f(x) at film x):
+    where f steps from 1 to 10 at x = 3.3 under a uniform light, the centres' light bends only
+    with the pixels' mean colours (``pixel_textures``), which they already hold: nothing is
+    supersampled. Where the light steps so and f is a checker finer than the sub-samples (0.1 /
+    1.9 in strips an eighth of a pixel wide), the shaded sub-samples of pixels 2 and 3 take the
+    pixel's mean colour (1 here), not f at their points (0.1 at each cell's centre)."""
+    sensor = mi.load_dict({"type": "orthographic",
+                           "film": {"type": "hdrfilm", "width": 8, "height": 4, "rfilter": {"type": "box"}}})
+    film_x = lambda ray: (1.0 - ray.o.x) * 4.0
+    if case == "texture_edge":
+        light, factor = (lambda x: 1.0 + 0.0 * x), (lambda x: dr.select(x < 3.3, 1.0, 10.0))
+    else:
+        light = lambda x: dr.select(x < 3.3, 1.0, 10.0)
+        factor = lambda x: 0.1 + 1.8 * (dr.floor(x * 8.0) - 2.0 * dr.floor(x * 4.0))   # 0 / 1 per strip
+    shaded = []
+
+    def surface(ray):
+        width = dr.width(ray.o.x)
+        return dr.zeros(mi.UInt32, width), dr.zeros(mi.Vector3f, width) + mi.Vector3f(0, 0, 1), \
+            mi.Point3f(ray.o.x, ray.o.y, 0.0)
+
+    def texture_fn(ray):
+        f = mi.Color3f(factor(film_x(ray)))
+        return (*surface(ray), f, f)
+
+    def shade(ray, cuts, texture):
+        shaded.append(dr.width(ray.o.x))
+        return mi.Color3f(light(film_x(ray))) * (mi.Color3f(factor(film_x(ray))) if texture is None else texture[0])
+    img = indirect_pass.render(shade, surface, sensor, edge_spp=64, texture_fn=texture_fn)[..., 0]
+    g = (np.arange(indirect_pass.TEXTURE_PER_AXIS) + 0.5) / indirect_pass.TEXTURE_PER_AXIS
+    points = lambda i: np.concatenate([[i + 0.5], i + g])          # the centre and the grid along x
+    mean_factor = np.array([np.asarray(factor(mi.Float(np.repeat(points(i), [1] + [len(g)] * len(g)))))
+                            .mean() for i in range(8)])             # the pixel mean of pixel_textures
+    if case == "texture_edge":
+        assert np.allclose(img, mean_factor, rtol=1e-5) and sum(shaded) == 32
+        return
+    c = indirect_pass.SHARP_PER_AXIS
+    cells = 3 + (np.arange(c) + 0.5) / c
+    assert sum(shaded) == 32 + 2 * 4 * c * c
+    assert np.allclose(img[:, 3], np.asarray(light(mi.Float(cells))).mean() * mean_factor[3], rtol=1e-5)
+
+
+def test_pixels_where_the_light_is_sharp_get_the_path_tracers_light(monkeypatch):
+    """The seminar's sharp (GGX 0.05) triangle standing on the floor: its caustic's edges and
+    the light next to the contact line change within a pixel. Where the pixel centres' light
+    bends sharply (``indirect_pass.sharp_light_pixels``), the shaded sub-samples bring those
+    pixels closer to the path tracer than their centres alone (measured: rel L1 0.028 -> 0.019
+    over 64 pixels)."""
+    scene = mi.load_dict(plane_and_panel(rough_conductor(0.05, "ggx"), res=32, panel="triangle"))
+    ref = path_reference(scene, 3, spp=2048, passes=2)
+    on = render(scene, {"type": "sgreflect"}, spp=16)
+    monkeypatch.setattr(indirect_pass, "SHARP_LIGHT", 1e30)
+    off = render(scene, {"type": "sgreflect"}, spp=16)
+    sharp = np.abs(on - off).max(axis=2) > 1e-6
+    err_on, err_off = relative_l1(on[sharp], ref[sharp]), relative_l1(off[sharp], ref[sharp])
+    print(f"{sharp.sum()} pixels supersampled: rel L1 {err_off:.3f} -> {err_on:.3f}")
+    assert sharp.sum() >= 20
+    assert err_on < 0.85 * err_off
 
 
 @contextlib.contextmanager
