@@ -97,6 +97,11 @@ def _footprint(sensor, px, py, size, points):
     return np.linalg.norm((o1 - o) + t[:, None] * (d1 - d), axis=1)
 
 
+def _texture_rows(texture, i):
+    """The rows i of receivers' texture factors (n, 6), or None where there are none."""
+    return None if texture is None else texture[i]
+
+
 def _shade(shade_fn, sensor, px, py, size, cuts=None, texture=None):
     """Radiance (n, 3) of rays through film positions (px, py) in pixels; texture: None, or the
     receivers' texture factors (n, 6) (``pixel_textures``)."""
@@ -152,7 +157,7 @@ def shape_mask(scene, shape_id):
                          scene.sensors()[0]) > 0
 
 
-def _neighbour_pairs(shape):
+def _neighbour_pairs():
     """Index pairs (a, b) of every two 4-neighbouring pixels of an (h, w, ...) array."""
     for axis in (0, 1):
         a, b = [slice(None)] * 2, [slice(None)] * 2
@@ -169,7 +174,7 @@ def edge_pixels(shape, normal):
     """(h, w) bool: pixels whose 4-neighbourhood holds another shape id (the background,
     0xFFFFFFFF, included) or a crease."""
     edge = np.zeros(shape.shape, bool)
-    for a, b in _neighbour_pairs(shape):
+    for a, b in _neighbour_pairs():
         diff = ~_same_surface(shape, normal, a, b) & ((shape[a] != 0xFFFFFFFF) | (shape[b] != 0xFFFFFFFF))
         edge[a] |= diff
         edge[b] |= diff
@@ -231,13 +236,14 @@ def render(shade_fn, surface_fn, sensor, edge_spp, shared=None, texture_fn=None,
     centres = (L.reshape(h, w, 3), sid.reshape(h, w), n.reshape(h, w, 3), p.reshape(h, w, 3))
     img = centres[0].copy()
     k = int(round(np.sqrt(max(edge_spp, 1))))
+    tex_image = None if tex is None else tex.reshape(h, w, 6)
     total = img if direct is None else img + direct
-    sharp = sharp_light_pixels(img, total, centres[1], centres[2], None if tex is None else tex.reshape(h, w, 6))
+    sharp = sharp_light_pixels(img, total, centres[1], centres[2], tex_image)
     edge = edge_pixels(centres[1], centres[2]) | sharp
     sub_samples = None                          # (edge, samples) for ``reconstruct``
     if k > 1 and edge.any():
         values, px, py = _edge_samples(shade_fn, surface_fn, sensor, centres, edge, sharp, k, shared, points,
-                                       None if tex is None else (texture_fn, tex.reshape(h, w, 6)))
+                                       None if tex is None else (texture_fn, tex_image))
         img[edge] = values.mean(axis=1)         # a non-finite sub-sample is reported with its pixel below
         sub_samples = (edge, (np.where(np.isfinite(values), values, 0.0).reshape(-1, 3), px, py, k))
     bad = ~np.isfinite(img).all(axis=2)
@@ -449,7 +455,6 @@ class SharedCutPass:
         """Light (h w, 3) at the pixel centres, row by row, whose first hits have shape ids sid
         (h w,), normals n and positions p (h w, 3), and the ``PointCuts``; texture: None or their
         receivers' texture factors (h w, 6) (``pixel_textures``)."""
-        rows = lambda i: None if texture is None else texture[i]
         w, h = (int(v) for v in sensor.film().crop_size())
         size = (w, h)
         grid = cut_points.Grid.over(w, h, self.spacing)
@@ -459,7 +464,7 @@ class SharedCutPass:
         # The cut points select their cuts and keep them.
         gx, gy = grid.points()
         g = gy * w + gx
-        img[g], cuts = self._select(shade_fn, sensor, gx + 0.5, gy + 0.5, size, rows(g))
+        img[g], cuts = self._select(shade_fn, sensor, gx + 0.5, gy + 0.5, size, _texture_rows(texture, g))
 
         # The other pixels: merged corner cuts where the three corners agree, else their own.
         rest = np.nonzero(~grid.is_point(w, h).ravel())[0]
@@ -467,10 +472,11 @@ class SharedCutPass:
         share = cut_points.usable(corners, sid[rest], n[rest], p[rest], sid[g], n[g], p[g], CREASE_COS)
         share &= (cuts.counts[corners] > 0).all(axis=1)     # a corner facing away from the camera has no cut
         q = rest[share]
-        img[q] = self._merge(shade_fn, sensor, x[q] + 0.5, y[q] + 0.5, size, cuts, corners[share], rows(q))
+        img[q] = self._merge(shade_fn, sensor, x[q] + 0.5, y[q] + 0.5, size, cuts, corners[share],
+                             _texture_rows(texture, q))
         own = rest[~share]
         if len(own):
-            img[own] = _shade(shade_fn, sensor, x[own] + 0.5, y[own] + 0.5, size, texture=rows(own))
+            img[own] = _shade(shade_fn, sensor, x[own] + 0.5, y[own] + 0.5, size, texture=_texture_rows(texture, own))
         return img, PointCuts(grid, cuts, sid[g], n[g], p[g])
 
     def shade_lone(self, shade_fn, sensor, px, py, size, group, sid, n, p, points, texture=None):
@@ -479,16 +485,16 @@ class SharedCutPass:
         grid triangle's three cut points lie on their own piece of surface merge the cut points'
         cuts (points: the ``PointCuts`` of ``render``), as the pixel centres between them do; the
         others share cuts within each `group` (``_shade_groups``)."""
-        rows = lambda i: None if texture is None else texture[i]
         light = np.zeros((len(px), 3))
         corners = points.grid.corners(px - 0.5, py - 0.5)
         near = cut_points.usable(corners, sid, n, p, points.sid, points.n, points.p, CREASE_COS)
         near &= (points.cuts.counts[corners] > 0).all(axis=1)
-        light[near] = self._merge(shade_fn, sensor, px[near], py[near], size, points.cuts, corners[near], rows(near))
+        light[near] = self._merge(shade_fn, sensor, px[near], py[near], size, points.cuts, corners[near],
+                                  _texture_rows(texture, near))
         far = ~near
         if far.any():
             light[far] = self._shade_groups(shade_fn, sensor, px[far], py[far], size, group[far], sid[far], n[far],
-                                            p[far], rows(far))
+                                            p[far], _texture_rows(texture, far))
         return light
 
     def _shade_groups(self, shade_fn, sensor, px, py, size, group, sid, n, p, texture=None):
@@ -498,7 +504,6 @@ class SharedCutPass:
         first, the middle and the last in their order), and the others merge those cuts where all
         of them lie on their own piece of surface (``cut_points.same_surface``), as the pixels
         between cut points do; the rest select their own."""
-        rows_of = lambda i: None if texture is None else texture[i]
         m, R = len(px), LONE_REPRESENTATIVES
         light = np.zeros((m, 3))
         _, of, count = np.unique(group, return_inverse=True, return_counts=True)   # of: each one's group
@@ -507,7 +512,7 @@ class SharedCutPass:
         big = count > R
         reps = order[start[big, None] + np.round(np.linspace(0.0, 1.0, R)[None, :] * (count[big, None] - 1))
                      .astype(np.int64)].ravel()
-        light[reps], cuts = self._select(shade_fn, sensor, px[reps], py[reps], size, rows_of(reps))
+        light[reps], cuts = self._select(shade_fn, sensor, px[reps], py[reps], size, _texture_rows(texture, reps))
         block = np.full(len(count), -1)
         block[big] = np.arange(big.sum())           # a big group's representatives: reps[R b : R b + R]
         rows = block[of][:, None] * R + np.arange(R)[None, :]
@@ -516,10 +521,10 @@ class SharedCutPass:
         c = np.nonzero(~is_rep & (block[of] >= 0))[0]
         ok = cut_points.usable(rows[c], sid[c], n[c], p[c], sid[reps], n[reps], p[reps], BORROW_COS)
         q = c[ok & (cuts.counts[rows[c]] > 0).all(axis=1)]
-        light[q] = self._merge(shade_fn, sensor, px[q], py[q], size, cuts, rows[q], rows_of(q))
+        light[q] = self._merge(shade_fn, sensor, px[q], py[q], size, cuts, rows[q], _texture_rows(texture, q))
         own = np.setdiff1d(np.nonzero(~is_rep)[0], q)
         if len(own):
-            light[own] = _shade(shade_fn, sensor, px[own], py[own], size, texture=rows_of(own))
+            light[own] = _shade(shade_fn, sensor, px[own], py[own], size, texture=_texture_rows(texture, own))
         return light
 
     def _select(self, shade_fn, sensor, px, py, size, texture=None):
@@ -531,7 +536,7 @@ class SharedCutPass:
         for k in range(0, len(px), chunk):
             c = slice(k, k + chunk)
             record = cut.CutRecord.empty(len(px[c]), self.cap)
-            light[c] = _shade(shade_fn, sensor, px[c], py[c], size, record, None if texture is None else texture[c])
+            light[c] = _shade(shade_fn, sensor, px[c], py[c], size, record, _texture_rows(texture, c))
             parts.append(record.selected())
         if not parts:
             return light, SelectedCuts(np.zeros((0, 1), np.uint32), np.zeros(0, np.int64), np.zeros(0, np.uint32),
@@ -560,5 +565,5 @@ class SharedCutPass:
             shared = cut.SharedCuts(u32(cuts.ids), u32(cuts.counts), u32(cuts.levels), to_device(mi.Float, cuts.scales),
                                     cuts.ids.shape[1], [u32(mine[:, k]) for k in range(3)])
             light[order] = _shade(shade_fn, sensor, px[order], py[order], size, shared,
-                                  None if texture is None else texture[order])
+                                  _texture_rows(texture, order))
         return light

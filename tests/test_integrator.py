@@ -751,6 +751,24 @@ def test_edge_supersampling_reduces_silhouette_error():
     assert err[16] < 0.9 * err[1]
 
 
+def _strip_film():
+    """An 8 x 4 orthographic film with a box filter, looking down at the plane z = 0."""
+    return mi.load_dict({"type": "orthographic",
+                         "film": {"type": "hdrfilm", "width": 8, "height": 4, "rfilter": {"type": "box"}}})
+
+
+def _film_x(ray):
+    """The film x (pixels) of a ray of ``_strip_film``, which spans world x from 1 to -1."""
+    return (1.0 - ray.o.x) * 4.0
+
+
+def _plane_surface(ray):
+    """``indirect_pass.render``'s surface_fn for one shape, the plane z = 0, under ``_strip_film``."""
+    width = dr.width(ray.o.x)
+    return dr.zeros(mi.UInt32, width), dr.zeros(mi.Vector3f, width) + mi.Vector3f(0, 0, 1), \
+        mi.Point3f(ray.o.x, ray.o.y, 0.0)
+
+
 @pytest.mark.parametrize("tilt, spp", [(0.0, 16), (10.0, 16), (0.0, 64)])
 def test_edge_pixels_take_each_surfaces_share_shading_only_what_no_centre_sees(tilt, spp):
     """The indirect pass over made-up surfaces on an 8x4 orthographic film, by film x (pixels):
@@ -763,14 +781,12 @@ def test_edge_pixels_take_each_surfaces_share_shading_only_what_no_centre_sees(t
     them), and background pixels next to background are no edges. With B tilted away (z = 10 x,
     seen at a grazing angle: a pixel spans 10 footprints of it), B's sub-samples far from its
     centres are shaded too."""
-    sensor = mi.load_dict({"type": "orthographic",
-                           "film": {"type": "hdrfilm", "width": 8, "height": 4, "rfilter": {"type": "box"}}})
-    film_x = lambda ray: (1.0 - ray.o.x) * 4.0                 # the orthographic film spans x in [1, -1]
+    sensor = _strip_film()
     rays = {"shaded": 0, "surfaces": 0}
     U = mi.UInt32
 
     def surface(ray):
-        x, width = film_x(ray), dr.width(ray.o.x)
+        x, width = _film_x(ray), dr.width(ray.o.x)
         rays["surfaces"] += width
         on_c = (x >= 2.56) & (x < 2.7)
         sid = dr.select(x < 2.3, U(1), dr.select(on_c, U(3), dr.select(x < 6.0, U(2), U(0xFFFFFFFF))))
@@ -785,7 +801,7 @@ def test_edge_pixels_take_each_surfaces_share_shading_only_what_no_centre_sees(t
 
     def shade(ray, cuts, texture):
         rays["shaded"] += dr.width(ray.o.x)
-        return mi.Color3f(light(film_x(ray)))
+        return mi.Color3f(light(_film_x(ray)))
     img = indirect_pass.render(shade, surface, sensor, edge_spp=spp)[..., 0]
     k = int(round(spp ** 0.5))
     sub = np.array([i + (np.arange(k) + 0.5) / k for i in range(8)])          # sub-sample x per pixel
@@ -812,21 +828,14 @@ def test_a_sharp_edge_of_the_light_is_box_filtered_by_shaded_sub_samples(direct)
     resolution (half the step over SHARP_PER_AXIS). The
     ramp's pixels keep their centres (exact there), and under a bright direct light (1000, the
     total the bend is measured against) nothing is supersampled."""
-    sensor = mi.load_dict({"type": "orthographic",
-                           "film": {"type": "hdrfilm", "width": 8, "height": 4, "rfilter": {"type": "box"}}})
-    film_x = lambda ray: (1.0 - ray.o.x) * 4.0                 # the orthographic film spans x in [1, -1]
+    sensor = _strip_film()
     light = lambda x: dr.select(x < 3.3, 1.0, 10.0) + dr.maximum(x - 5.0, 0.0)
     shaded = []
 
-    def surface(ray):
-        width = dr.width(ray.o.x)
-        return dr.zeros(mi.UInt32, width), dr.zeros(mi.Vector3f, width) + mi.Vector3f(0, 0, 1), \
-            mi.Point3f(ray.o.x, ray.o.y, 0.0)
-
     def shade(ray, cuts, texture):
         shaded.append(dr.width(ray.o.x))
-        return mi.Color3f(light(film_x(ray)))
-    img = indirect_pass.render(shade, surface, sensor, edge_spp=64, direct=np.full((4, 8, 3), direct))[..., 0]
+        return mi.Color3f(light(_film_x(ray)))
+    img = indirect_pass.render(shade, _plane_surface, sensor, edge_spp=64, direct=np.full((4, 8, 3), direct))[..., 0]
     assert np.allclose(img, img[0])
     centres = [1, 1, 1, 10, 10, 10.5, 11.5, 12.5]
     if direct:
@@ -848,9 +857,7 @@ def test_a_textures_detail_is_not_taken_for_the_lights(case):
     supersampled. Where the light steps so and f is a checker finer than the sub-samples (0.1 /
     1.9 in strips an eighth of a pixel wide), the shaded sub-samples of pixels 2 and 3 take the
     pixel's mean colour (1 here), not f at their points (0.1 at each cell's centre)."""
-    sensor = mi.load_dict({"type": "orthographic",
-                           "film": {"type": "hdrfilm", "width": 8, "height": 4, "rfilter": {"type": "box"}}})
-    film_x = lambda ray: (1.0 - ray.o.x) * 4.0
+    sensor = _strip_film()
     if case == "texture_edge":
         light, factor = (lambda x: 1.0 + 0.0 * x), (lambda x: dr.select(x < 3.3, 1.0, 10.0))
     else:
@@ -858,19 +865,15 @@ def test_a_textures_detail_is_not_taken_for_the_lights(case):
         factor = lambda x: 0.1 + 1.8 * (dr.floor(x * 8.0) - 2.0 * dr.floor(x * 4.0))   # 0 / 1 per strip
     shaded = []
 
-    def surface(ray):
-        width = dr.width(ray.o.x)
-        return dr.zeros(mi.UInt32, width), dr.zeros(mi.Vector3f, width) + mi.Vector3f(0, 0, 1), \
-            mi.Point3f(ray.o.x, ray.o.y, 0.0)
-
     def texture_fn(ray):
-        f = mi.Color3f(factor(film_x(ray)))
-        return (*surface(ray), f, f)
+        f = mi.Color3f(factor(_film_x(ray)))
+        return (*_plane_surface(ray), f, f)
 
     def shade(ray, cuts, texture):
         shaded.append(dr.width(ray.o.x))
-        return mi.Color3f(light(film_x(ray))) * (mi.Color3f(factor(film_x(ray))) if texture is None else texture[0])
-    img = indirect_pass.render(shade, surface, sensor, edge_spp=64, texture_fn=texture_fn)[..., 0]
+        f = mi.Color3f(factor(_film_x(ray))) if texture is None else texture[0]
+        return mi.Color3f(light(_film_x(ray))) * f
+    img = indirect_pass.render(shade, _plane_surface, sensor, edge_spp=64, texture_fn=texture_fn)[..., 0]
     g = (np.arange(indirect_pass.TEXTURE_PER_AXIS) + 0.5) / indirect_pass.TEXTURE_PER_AXIS
     points = lambda i: np.concatenate([[i + 0.5], i + g])          # the centre and the grid along x
     mean_factor = np.array([np.asarray(factor(mi.Float(np.repeat(points(i), [1] + [len(g)] * len(g)))))
