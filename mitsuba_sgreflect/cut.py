@@ -267,6 +267,17 @@ def _mask_integral(V, axis, sharpness, stretch=None):
     return scale * sg.sg_inner_product(axis, sharpness, pre * inv_length, lam)
 
 
+def _product_peak(V, axis, sharpness, stretch):
+    """The peak direction of the lobe G(w; axis, sharpness) stretched by `stretch`
+    (``sg.WarpStretch``) times the node's visibility mask: the axis of their product in the
+    lobe's isotropic frame (the mask there as in ``_mask_integral``), mapped back."""
+    pre = stretch.pre(V.r)
+    length2 = dr.maximum(dr.squared_norm(pre), 1e-30)
+    lam = V.mask_sharpness * length2 * dr.sqrt(length2)
+    p = sharpness * axis + lam * (pre * dr.rsqrt(length2))
+    return dr.normalize(stretch.post(dr.normalize(p)))
+
+
 def node_estimate(scene, si, data, rec, e, active, visibility):
     """Estimate, lower and upper bound (Color3f each) of the unoccluded light of inner node
     element e (the estimate clamped into the bound), the node's visibility (Float) and whether
@@ -317,8 +328,13 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
                 active & dr.any(rec.diffuse > 0))
         if fx['diffuse_glossy']:
             for lam, mu, (lo_k, hi_k) in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_stretched):
+                # the shape factor where the node holds the lobe, as a triangle takes it at the
+                # lobe's peak over it: at the node's centre, on a receiver seen at grazing (whose
+                # factor grows by orders of magnitude within 20 degrees of its axis) nodes of
+                # 2-16 triangles brought 17-88 % more than their triangles
                 mask = _mask_integral(V, rec.lobe_axis, lam, rec.lobe_stretch)
-                mu_r = mu * held_blend(rec.lobe_shape(V.r, lam, True), V.omega * mask, lam)
+                mu_r = mu * held_blend(rec.lobe_shape(_product_peak(V, rec.lobe_axis, lam, rec.lobe_stretch), lam, True),
+                                       V.omega * mask, lam)
                 add(Ld_omega * H * mu_r * mask, H * mu_r * lo_k * Ld_lo_omega, H_hi * mu_r * hi_k * Ld_hi_omega,
                     active & dr.any(rec.specular > 0) & (mu > 0))
 

@@ -20,6 +20,10 @@ import numpy as np
 #: A corner further from the pixel's tangent plane than this fraction of its distance does not
 #: either (a depth step on the same shape; a smooth curved surface stays below it).
 PLANE_TOL = 0.3
+#: A receiver whose grid triangle a silhouette, crease or depth step crosses may merge the cuts
+#: of the three nearest cut points on its own piece of surface among the NEAR_POINTS x
+#: NEAR_POINTS around its grid cell (``sharing_points``, `beyond`): one cell further on every side.
+NEAR_POINTS = 4
 
 
 def axis_points(n, spacing):
@@ -63,6 +67,18 @@ class Grid:
         lower = fx + fy <= 1.0
         return np.stack([np.where(lower, c00, c11), c10, c01], axis=1)
 
+    def near_points(self, x, y):
+        """((n, NEAR_POINTS^2) indices of the cut points around the grid cell holding pixels
+        (x, y), -1 past the grid's border; their squared distances from the pixels, in pixels^2)."""
+        reach = np.arange(NEAR_POINTS) - (NEAR_POINTS // 2 - 1)
+        i = np.clip(np.searchsorted(self.xs, x, 'right') - 1, 0, len(self.xs) - 2)[:, None] + reach[None, :]
+        j = np.clip(np.searchsorted(self.ys, y, 'right') - 1, 0, len(self.ys) - 2)[:, None] + reach[None, :]
+        inside = ((i >= 0) & (i < len(self.xs)))[:, None, :] & ((j >= 0) & (j < len(self.ys)))[:, :, None]
+        i, j = np.clip(i, 0, len(self.xs) - 1), np.clip(j, 0, len(self.ys) - 1)
+        dist = (self.xs[i] - x[:, None])[:, None, :] ** 2 + (self.ys[j] - y[:, None])[:, :, None] ** 2
+        ids = np.where(inside, j[:, :, None] * len(self.xs) + i[:, None, :], -1)
+        return ids.reshape(len(x), -1), dist.reshape(len(x), -1)
+
 
 def same_surface(shape, normal, position, other_shape, other_normal, other_position, crease_cos):
     """(n,) bool: the points (shape id, normal, position each, (n,) / (n, 3)) and the others lie
@@ -83,6 +99,31 @@ def usable(corner_ids, shape, normal, position, corner_shape, corner_normal, cor
         ok &= same_surface(shape, normal, position, corner_shape[c], corner_normal[c], corner_position[c],
                            crease_cos)
     return ok
+
+
+def sharing_points(grid, x, y, shape, normal, position, point_shape, point_normal, point_position, has_cut,
+                   crease_cos, beyond=False):
+    """(corner ids (n, 3), ok (n,)): the three cut points whose cuts the receivers at pixel
+    coordinates (x, y) merge (shape id, normal, position of their first hits each; the cut
+    points': point_*, and has_cut (P,) bool, whether a point kept its cut). Their grid
+    triangle's (``Grid.corners``) where its three corners lie on the receiver's own piece of
+    surface (``same_surface``) and have cuts; else, `beyond`, the three nearest such cut points
+    around its cell (``Grid.near_points``: next to a silhouette or a contact line, its own
+    surface's cut points beyond its triangle). ok: False where there are not three."""
+    corners = grid.corners(x, y)
+    ok = (usable(corners, shape, normal, position, point_shape, point_normal, point_position, crease_cos)
+          & has_cut[corners].all(axis=1))
+    rest = np.nonzero(~ok)[0] if beyond else []
+    if len(rest):
+        ids, dist = grid.near_points(x[rest], y[rest])
+        c, r = np.maximum(ids.ravel(), 0), np.repeat(rest, ids.shape[1])
+        fit = (ids.ravel() >= 0) & has_cut[c] & same_surface(shape[r], normal[r], position[r], point_shape[c],
+                                                             point_normal[c], point_position[c], crease_cos)
+        dist = np.where(fit.reshape(ids.shape), dist, np.inf)
+        nearest = np.argsort(dist, axis=1, kind='stable')[:, :3]
+        corners[rest] = np.take_along_axis(ids, nearest, axis=1)
+        ok[rest] = np.isfinite(np.take_along_axis(dist, nearest[:, 2:], axis=1)[:, 0])
+    return corners, ok
 
 
 def sort_by_leaf(ids, size, leaf_first):

@@ -26,9 +26,11 @@ a silhouette over its neighbours as it does in the direct pass and the path trac
 With ``cut_spacing`` > 1 (``SharedCutPass``) the pixel centres are shaded in three wavefronts:
 the cut points select their cuts and keep them, the pixels whose grid triangle lies on their own
 surface merge their corners' cuts, and the rest select their own (``cut_points``). The edge
-sub-samples that are shaded share cuts within their pixel (``SharedCutPass.shade_lone``): on the
-Cornell box, whose side walls are seen at grazing angles along their creases with the back wall,
-9068 of them selected a cut each, about 7.8 s of the render's 14 s at 1 spp.
+sub-samples that are shaded merge the cut points' cuts too, those of their grid triangle or of
+the nearest cut points on their surface, and where there are none share cuts within their pixel
+(``SharedCutPass.shade_lone``): on the Cornell box, whose side walls are seen at grazing angles
+along their creases with the back wall, 9068 of them once selected a cut each, about 7.8 s of
+the render's 14 s at 1 spp.
 """
 from dataclasses import dataclass
 import logging
@@ -468,9 +470,8 @@ class SharedCutPass:
 
         # The other pixels: merged corner cuts where the three corners agree, else their own.
         rest = np.nonzero(~grid.is_point(w, h).ravel())[0]
-        corners = grid.corners(x[rest], y[rest])
-        share = cut_points.usable(corners, sid[rest], n[rest], p[rest], sid[g], n[g], p[g], CREASE_COS)
-        share &= (cuts.counts[corners] > 0).all(axis=1)     # a corner facing away from the camera has no cut
+        corners, share = cut_points.sharing_points(grid, x[rest], y[rest], sid[rest], n[rest], p[rest], sid[g], n[g],
+                                                   p[g], cuts.counts > 0, CREASE_COS)
         q = rest[share]
         img[q] = self._merge(shade_fn, sensor, x[q] + 0.5, y[q] + 0.5, size, cuts, corners[share],
                              _texture_rows(texture, q))
@@ -483,12 +484,15 @@ class SharedCutPass:
         """Light (m, 3) at receivers that are no pixel centres (film positions px, py; shape ids,
         normals, positions of their first hits sid, n, p; texture: see ``_shade``). Those whose
         grid triangle's three cut points lie on their own piece of surface merge the cut points'
-        cuts (points: the ``PointCuts`` of ``render``), as the pixel centres between them do; the
-        others share cuts within each `group` (``_shade_groups``)."""
+        cuts (points: the ``PointCuts`` of ``render``), as the pixel centres between them do, and
+        so do those with three other cut points of their surface near (``cut_points.sharing_points``;
+        on the ring the sub-samples of its sharp pixels, next to its contact with the floor,
+        selected three cuts each, and the render took 7 % longer); the others share cuts within each
+        `group` (``_shade_groups``). A pixel centre that merged cut points beyond its triangle
+        put the ring's indirect rel MSE 17 % up, where its sub-samples' changed it by 1 %."""
         light = np.zeros((len(px), 3))
-        corners = points.grid.corners(px - 0.5, py - 0.5)
-        near = cut_points.usable(corners, sid, n, p, points.sid, points.n, points.p, CREASE_COS)
-        near &= (points.cuts.counts[corners] > 0).all(axis=1)
+        corners, near = cut_points.sharing_points(points.grid, px - 0.5, py - 0.5, sid, n, p, points.sid, points.n,
+                                                  points.p, points.cuts.counts > 0, CREASE_COS, beyond=True)
         light[near] = self._merge(shade_fn, sensor, px[near], py[near], size, points.cuts, corners[near],
                                   _texture_rows(texture, near))
         far = ~near

@@ -27,6 +27,42 @@ def test_grid_corners_hold_the_pixel():
         assert grid.is_point(w, h).sum() == grid.size
 
 
+def test_receivers_whose_grid_triangle_fails_merge_the_nearest_cut_points_of_their_surface():
+    """``sharing_points`` with `beyond`: a receiver whose grid triangle holds a cut point on
+    another surface, or one without a cut, merges the three nearest cut points that lie on its
+    surface and have cuts, among those at most one cell beyond its own cell's corners (checked by
+    brute force over every cut point); one whose triangle holds keeps it, and without `beyond`
+    the others get none."""
+    rng = np.random.default_rng(3)
+    grid = cut_points.Grid.over(23, 17, 4)
+    gx, gy = grid.points()
+    P, n = grid.size, 800
+    point_sid = (rng.random(P) < 0.3).astype(np.uint32)          # shape 1 holes in the floor, shape 0
+    has_cut = rng.random(P) < 0.9
+    up = lambda k: np.tile([0.0, 0.0, 1.0], (k, 1))
+    point_p = np.stack([gx, gy, np.zeros(P)], axis=1).astype(float)
+    x, y = rng.uniform(0, 22, n), rng.uniform(0, 16, n)
+    receiver = (np.zeros(n, np.uint32), up(n), np.stack([x, y, np.zeros(n)], axis=1))
+    args = (grid, x, y, *receiver, point_sid, up(P), point_p, has_cut, 0.9)
+    corners, ok = cut_points.sharing_points(*args, beyond=True)
+    in_triangle, ok_triangle = cut_points.sharing_points(*args)
+    good = (point_sid == 0) & has_cut
+    cell_x = np.clip(np.searchsorted(grid.xs, x, 'right') - 1, 0, len(grid.xs) - 2)
+    cell_y = np.clip(np.searchsorted(grid.ys, y, 'right') - 1, 0, len(grid.ys) - 2)
+    ix, iy = np.searchsorted(grid.xs, gx), np.searchsorted(grid.ys, gy)
+    assert 0.1 < ok_triangle.mean() < 0.5 and ok.mean() > 0.95
+    for k in range(n):
+        if ok_triangle[k]:
+            assert ok[k] and np.array_equal(corners[k], in_triangle[k]) and good[corners[k]].all()
+            continue
+        near = (good & (ix >= cell_x[k] - 1) & (ix <= cell_x[k] + 2) & (iy >= cell_y[k] - 1)
+                & (iy <= cell_y[k] + 2))
+        dist = np.where(near, (gx - x[k]) ** 2 + (gy - y[k]) ** 2, np.inf)
+        assert ok[k] == (near.sum() >= 3)
+        if ok[k]:
+            assert np.allclose(np.sort(dist[corners[k]]), np.sort(dist)[:3]) and len(set(corners[k])) == 3
+
+
 def _random_cut(tree, rng):
     """A random cut of the forest (every leaf under exactly one element), as element ids."""
     N, out, stack = tree.n_triangles, [], list(tree.roots)
@@ -140,9 +176,10 @@ def test_a_cut_the_budget_binds_covers_every_leaf_once_within_the_budget(max_cut
 
 @pytest.fixture(scope="module")
 def ball():
+    """The ball scene at 32 x 32, and its one-bounce light by brute force and with a cut per pixel."""
     sc = _ball_scene(32)
     base = {"type": "sgreflect", "direct": False}
-    return sc, base, render(sc, {**base, "tree_threshold": 10 ** 9}, 1)
+    return sc, base, render(sc, {**base, "tree_threshold": 10 ** 9}, 1), render(sc, {**base, "cut_spacing": 1}, 1)
 
 
 @pytest.mark.parametrize("spacing", [4, 8])
@@ -151,8 +188,7 @@ def test_shared_cuts_agree_with_brute_force(ball, spacing):
     cut_error of brute force (rel L1) and no further from it than per-pixel cuts allow (1.5 x
     their error + 0.2 %). Unrefined, at 8 on this 32 x 32 image the merge missed part of what the
     pixels between need (rel L1 0.0112 against 0.0061 refined; at 4 0.0059 against 0.0046)."""
-    sc, base, brute = ball
-    own = render(sc, base, 1)
+    sc, base, brute, own = ball
     shared = render(sc, {**base, "cut_spacing": spacing}, 1)
     l1_own, l1 = relative_l1(own, brute), relative_l1(shared, brute)
     print(f"cut_spacing {spacing}: rel L1 vs brute {l1:.4f} (per pixel {l1_own:.4f}), "
@@ -191,7 +227,8 @@ def test_cut_spacing_is_checked():
 
 
 def test_edge_sub_samples_share_cuts_and_agree_with_brute_force(monkeypatch):
-    """The shaded sub-samples of an edge pixel on one surface share the cuts of three of them
+    """The shaded sub-samples of an edge pixel merge the cuts of three cut points of their surface,
+    their grid triangle's or the nearest, else share the cuts of three of them
     (``SharedCutPass.shade_lone``): on the Cornell box at 24 x 24 (nearly every pixel an edge
     pixel, the side walls seen at grazing angles), its edge pixels are as close to brute force
     as with a cut selected at every sub-sample (1.2 x its rel L1 + 0.2 %)."""

@@ -150,20 +150,29 @@ def _columns(a):
 class _NodesSeen:
     """The receivers at a scene's pixel centres (visibility off), the tree's inner nodes as they
     estimate and bound their light there (``cut.node_estimate``), and the exact sum of their
-    triangles' light (``one_bounce.triangle_radiance``): channel means, one value per receiver."""
+    triangles' light (``one_bounce.triangle_radiance``): channel means, one value per receiver.
+    Each is evaluated for many elements at once, a lane per (element, receiver)."""
 
     def __init__(self, sc, res, **props):
-        self.sc = sc
+        self.sc, self.res = sc, res
         integ = mi.load_dict({"type": "sgreflect", "direct": False, "receiver_visibility": "none", **props})
         integ.prepare(sc)
         self.data = data = integ.data
         self.N = data.stats["triangles"]
-        y, x = np.mgrid[0:res, 0:res]
-        ray, _ = indirect_pass._rays(sc.sensors()[0], x.ravel() + 0.5, y.ravel() + 0.5, (res, res))
-        self.si = sc.ray_intersect(ray)
-        self.rec, self.on = one_bounce.receiver(self.si, data.buffers, self.si.is_valid())
         self.left, self.right = np.array(data.buffers["node_left"]), np.array(data.buffers["node_right"])
-        self._exact = {}
+        self.exact, = self._per_receiver(np.arange(self.N), lambda si, rec, on, t: [one_bounce.triangle_radiance(
+            sc, si, data, rec, t, on, 3, "none")])
+
+    def _per_receiver(self, elements, fn):
+        """[(len(elements), receivers)] of each Color3f of fn(si, rec, active, element) -> list at
+        every receiver, channel means."""
+        y, x = (np.tile(a.ravel(), len(elements)) for a in np.mgrid[0:self.res, 0:self.res])
+        ray, _ = indirect_pass._rays(self.sc.sensors()[0], x + 0.5, y + 0.5, (self.res, self.res))
+        si = self.sc.ray_intersect(ray)
+        rec, on = one_bounce.receiver(si, self.data.buffers, si.is_valid())
+        values = fn(si, rec, on, mi.UInt32(np.repeat(elements, self.res ** 2).astype(np.uint32)))
+        dr.eval(*values)
+        return [_columns(v).mean(axis=1).reshape(len(elements), -1) for v in values]
 
     def members(self, e):
         out, stack = [], [e]
@@ -177,45 +186,37 @@ class _NodesSeen:
 
     def truth(self, e):
         """The sum of the exact light of element e's triangles."""
-        total = 0.0
-        for t in self.members(e):
-            if t not in self._exact:
-                self._exact[t] = _columns(one_bounce.triangle_radiance(
-                    self.sc, self.si, self.data, self.rec, dr.opaque(mi.UInt32, int(t)), self.on, 3, "none"))
-            total = total + self._exact[t]
-        return total.mean(axis=1)
+        return self.exact[self.members(e)].sum(axis=0)
 
-    def estimate(self, e):
-        """(estimate, lower bound, upper bound) of inner node e."""
-        return tuple(_columns(a).mean(axis=1) for a in cut.node_estimate(
-            self.sc, self.si, self.data, self.rec, dr.opaque(mi.UInt32, int(e)), self.on, "none")[:3])
+    def estimates(self, nodes):
+        """(estimate, lower bound, upper bound), each (len(nodes), receivers), of inner nodes."""
+        return self._per_receiver(nodes, lambda si, rec, on, e: cut.node_estimate(
+            self.sc, si, self.data, rec, e, on, "none")[:3])
 
 
 def test_error_bound_encloses_the_sum_over_the_node():
     """lo <= sum of the exact values of the node's triangles <= hi (bounds ignore visibility), and
-    the bound is tight enough for the cut to stop: its width is at the median about twice the
-    node's light (measured 2.08; 4.59 when the stretched lobes were bounded over every azimuth and
-    the solid angle by A / d_min^2, which made the cut about twice as long on the shipped scenes)."""
+    the bound is tight enough for the cut to stop: its width is at the median about the node's
+    light. Measured over every node of at most 48 triangles at every receiver it lights: 1.06.
+    Over the first 1500 such pairs in a random order of the nodes it was 2.08, and 4.59 when the
+    stretched lobes were bounded over every azimuth and the solid angle by A / d_min^2, which made
+    the cut about twice as long on the shipped scenes."""
     seen = _NodesSeen(_ball_scene(16), 16)
     N = seen.N
     assert seen.data.stats["tree_nodes"] > 1000
-    rng = np.random.default_rng(0)
-    checked, inside, width = 0, 0, []
-    for e in N + rng.permutation(seen.data.stats["tree_nodes"]):
-        if len(seen.members(int(e))) > 48:
-            continue
-        truth = seen.truth(int(e))
-        est, lo, hi = seen.estimate(e)
-        lit = truth > 1e-6
-        checked += int(lit.sum())
-        inside += int((lit & (lo <= truth * 1.01) & (truth <= hi * 1.01)).sum())
-        width += list((hi - lo)[lit] / truth[lit])
-        assert np.all((lo <= est + 1e-7) & (est <= hi + 1e-7))
-        if checked > 1500:
-            break
+    nodes = np.array([e for e in range(N, N + seen.data.stats["tree_nodes"]) if len(seen.members(e)) <= 48])
+    truth = np.stack([seen.truth(e) for e in nodes])
+    est, lo, hi = seen.estimates(nodes)
+    assert np.all((lo <= est + 1e-7) & (est <= hi + 1e-7))
+    lit = truth > 1e-6
+    checked = int(lit.sum())
+    inside = int((lit & (lo <= truth * 1.01) & (truth <= hi * 1.01)).sum())
+    width = (hi - lo)[lit] / truth[lit]
+    print(f"{len(nodes)} nodes, {checked} lit (node, receiver) pairs: {inside / checked:.4f} inside the bound, "
+          f"median width {np.median(width):.2f}")
     assert checked > 1500
     assert inside / checked > 0.99
-    assert np.median(width) < 3.0
+    assert np.median(width) < 2.0
 
 
 @pytest.fixture(scope="module")
@@ -238,10 +239,13 @@ def test_tree_agrees_with_brute_force(ball):
     assert sizes[sizes > 0].mean() < 0.6 * integ.data.stats["triangles"]
 
 
-def test_zero_cut_error_reproduces_brute_force(ball):
+def test_zero_cut_error_reproduces_brute_force():
     """cut_error 0 is brute force whatever max_cut and cut_spacing say (with the default max_cut
-    it stopped at 1000 elements, deepest first: on a panel over a glossy floor 0.58 of the light)."""
-    sc, base, brute = ball
+    it stopped at 1000 elements, deepest first: on a panel over a glossy floor 0.58 of the light).
+    At 12 x 12: a cut of the whole tree per pixel is the suite's most expensive render."""
+    sc = _ball_scene(12)
+    base = {"type": "sgreflect", "direct": False, "edge_spp": 1}
+    brute = render(sc, {**base, "tree_threshold": 10 ** 9}, 1)
     for knobs in ({"max_cut": 100000}, {"max_cut": 30, "cut_spacing": 4}):
         img = render(sc, {**base, "cut_error": 0.0, **knobs}, 1)
         assert relative_l1(img, brute) < 1e-4, knobs
@@ -376,6 +380,29 @@ def _box_under_a_ceiling():
         "light": {"type": "point", "position": [0.3, 0.6, 0.2], "intensity": {"type": "rgb", "value": 2.0}}})
 
 
+def test_a_grazing_glossy_receiver_takes_its_lobes_shape_factor_where_the_node_holds_its_lobe():
+    """A GGX 0.1 floor seen at grazing, lit by a diffuse panel (diffuse -> glossy): its lobe is
+    stretched and its shape factor grows by orders of magnitude within 20 degrees of its axis.
+    A node's estimate takes the factor at the peak of the lobe times the node's mask
+    (``cut._product_peak``), as a triangle takes it at the lobe's peak over the triangle; taken
+    at the node's centre it counted the tail's factor for the whole node. Every node's estimate
+    at every receiver against the exact sum of its triangles, summed by node size: measured
+    +0.043 / +0.065 / +0.032 for nodes of 2 / 3-8 / 9-64 triangles (at the centre +0.096 /
+    +0.254 / +2.82). On the Cornell box's silver panel at 64 x 64, nodes of 2 / 5-8 / 9-16
+    triangles: +0.007 / -0.008 / -0.012, at the centre +0.17 / +0.36 / +0.88."""
+    s = plane_and_panel(diffuse([0.7, 0.7, 0.7]), res=16, floor=rough_conductor(0.1, "ggx"))
+    s["sensor"] = sensor(16, origin=(0, 0.6, 3.0), target=(0, 0.0, 0.0), fov=20)
+    seen = _NodesSeen(mi.load_dict(s), 16, effects="diffuse_glossy", tree_threshold=8)
+    nodes = np.arange(seen.N, seen.N + seen.data.stats["tree_nodes"])
+    size = np.array([len(seen.members(e)) for e in nodes])
+    truth = np.stack([seen.truth(e) for e in nodes])
+    est = seen.estimates(nodes)[0]
+    bias = [(est[m] - truth[m]).sum() / truth[m].sum() for m in (size == 2, (size >= 3) & (size <= 8),
+                                                                  (size >= 9) & (size <= 64))]
+    print("bias by node size (2, 3-8, 9-64 triangles):", np.round(bias, 4))
+    assert np.all(np.abs(bias) < 0.1)
+
+
 def test_a_node_of_differently_lit_faces_weighs_them_by_their_projected_area():
     """A node's diffuse light is the sum over its members of radiance x projected solid angle,
     to first order the node's radiance-weighted area vector (``tree.node_radiant_vectors``)
@@ -386,14 +413,11 @@ def test_a_node_of_differently_lit_faces_weighs_them_by_their_projected_area():
     error weighted by the light 0.049 (0.22 by the mean radiance), its 75th percentile 0.072
     (0.31)."""
     seen = _NodesSeen(_box_under_a_ceiling(), 12, tree_threshold=8, effects="diffuse_diffuse")
-    error, light = [], []
-    for e in range(seen.N, seen.N + seen.data.stats["tree_nodes"]):
-        truth = seen.truth(e)
-        est, _, _ = seen.estimate(e)
-        lit = truth > 1e-3 * truth.max()
-        error += list(np.abs(est - truth)[lit])
-        light += list(truth[lit])
-    error, light = np.array(error), np.array(light)
+    nodes = np.arange(seen.N, seen.N + seen.data.stats["tree_nodes"])
+    truth = np.stack([seen.truth(e) for e in nodes])
+    est = seen.estimates(nodes)[0]
+    lit = truth > 1e-3 * truth.max(axis=1, keepdims=True)
+    error, light = np.abs(est - truth)[lit], truth[lit]
     print(f"{len(light)} (node, receiver) pairs: error weighted by the light {error.sum() / light.sum():.4f}, "
           f"75th percentile of the relative error {np.percentile(error / light, 75):.4f}")
     assert len(light) > 1000
