@@ -160,6 +160,7 @@ class _NodesSeen:
         self.data = data = integ.data
         self.N = data.stats["triangles"]
         self.left, self.right = np.array(data.buffers["node_left"]), np.array(data.buffers["node_right"])
+        self.nodes = np.arange(self.N, self.N + data.stats["tree_nodes"])     # the inner nodes' element ids
         self.exact, = self._per_receiver(np.arange(self.N), lambda si, rec, on, t: [one_bounce.triangle_radiance(
             sc, si, data, rec, t, on, 3, "none")])
 
@@ -184,9 +185,9 @@ class _NodesSeen:
                 stack += [self.left[q - self.N], self.right[q - self.N]]
         return out
 
-    def truth(self, e):
-        """The sum of the exact light of element e's triangles."""
-        return self.exact[self.members(e)].sum(axis=0)
+    def truths(self, nodes):
+        """(len(nodes), receivers): the sum of the exact light of each node's triangles."""
+        return np.stack([self.exact[self.members(e)].sum(axis=0) for e in nodes])
 
     def estimates(self, nodes):
         """(estimate, lower bound, upper bound), each (len(nodes), receivers), of inner nodes."""
@@ -202,10 +203,9 @@ def test_error_bound_encloses_the_sum_over_the_node():
     stretched lobes were bounded over every azimuth and the solid angle by A / d_min^2, which made
     the cut about twice as long on the shipped scenes."""
     seen = _NodesSeen(_ball_scene(16), 16)
-    N = seen.N
     assert seen.data.stats["tree_nodes"] > 1000
-    nodes = np.array([e for e in range(N, N + seen.data.stats["tree_nodes"]) if len(seen.members(e)) <= 48])
-    truth = np.stack([seen.truth(e) for e in nodes])
+    nodes = np.array([e for e in seen.nodes if len(seen.members(e)) <= 48])
+    truth = seen.truths(nodes)
     est, lo, hi = seen.estimates(nodes)
     assert np.all((lo <= est + 1e-7) & (est <= hi + 1e-7))
     lit = truth > 1e-6
@@ -393,10 +393,9 @@ def test_a_grazing_glossy_receiver_takes_its_lobes_shape_factor_where_the_node_h
     s = plane_and_panel(diffuse([0.7, 0.7, 0.7]), res=16, floor=rough_conductor(0.1, "ggx"))
     s["sensor"] = sensor(16, origin=(0, 0.6, 3.0), target=(0, 0.0, 0.0), fov=20)
     seen = _NodesSeen(mi.load_dict(s), 16, effects="diffuse_glossy", tree_threshold=8)
-    nodes = np.arange(seen.N, seen.N + seen.data.stats["tree_nodes"])
-    size = np.array([len(seen.members(e)) for e in nodes])
-    truth = np.stack([seen.truth(e) for e in nodes])
-    est = seen.estimates(nodes)[0]
+    size = np.array([len(seen.members(e)) for e in seen.nodes])
+    truth = seen.truths(seen.nodes)
+    est = seen.estimates(seen.nodes)[0]
     bias = [(est[m] - truth[m]).sum() / truth[m].sum() for m in (size == 2, (size >= 3) & (size <= 8),
                                                                   (size >= 9) & (size <= 64))]
     print("bias by node size (2, 3-8, 9-64 triangles):", np.round(bias, 4))
@@ -413,9 +412,8 @@ def test_a_node_of_differently_lit_faces_weighs_them_by_their_projected_area():
     error weighted by the light 0.049 (0.22 by the mean radiance), its 75th percentile 0.072
     (0.31)."""
     seen = _NodesSeen(_box_under_a_ceiling(), 12, tree_threshold=8, effects="diffuse_diffuse")
-    nodes = np.arange(seen.N, seen.N + seen.data.stats["tree_nodes"])
-    truth = np.stack([seen.truth(e) for e in nodes])
-    est = seen.estimates(nodes)[0]
+    truth = seen.truths(seen.nodes)
+    est = seen.estimates(seen.nodes)[0]
     lit = truth > 1e-3 * truth.max(axis=1, keepdims=True)
     error, light = np.abs(est - truth)[lit], truth[lit]
     print(f"{len(light)} (node, receiver) pairs: error weighted by the light {error.sum() / light.sum():.4f}, "
