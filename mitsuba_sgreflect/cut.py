@@ -249,33 +249,35 @@ def _view(b, n, rec, active):
         w_hi=w_hi, cos_normal=-dr.dot(normal, r), normal_angle=theta, normal_spread=spread, normal_cone=cone)
 
 
-def _mask_integral(V, axis, sharpness, stretch=None):
-    """Integral of the unit SG G(w; axis, sharpness), or of that SG stretched by `stretch`
-    (``sg.WarpStretch``), against the node's visibility mask normalised to integrate to 1 (times
-    the node's solid angle it is the integral over the node).
-
-    Stretched: in the lobe's isotropic frame (w' = M^-1 w / |M^-1 w|, dw' = J dw with
-    J = |M^-1 w|^-3) the mask becomes, near r, an SG around r' = M^-1 r / |M^-1 r| of the same
-    peak and an integral J(r) times its own, so its sharpness is lambda_N / J(r)."""
-    if stretch is None:
-        return V.mask_scale * sg.sg_inner_product(axis, sharpness, V.r, V.mask_sharpness)
+def _mask_in_lobe_frame(V, stretch):
+    """The node's visibility mask in the isotropic frame of a lobe stretched by `stretch`
+    (``sg.WarpStretch``): there (w' = M^-1 w / |M^-1 w|, dw' = J dw with J = |M^-1 w|^-3) it
+    becomes, near r, an SG around r' = M^-1 r / |M^-1 r| of the same peak and an integral J(r)
+    times its own, so of sharpness lambda_N / J(r). Returns (r', lambda_N / J(r), J(r))."""
     pre = stretch.pre(V.r)
     inv_length = dr.rsqrt(dr.maximum(dr.squared_norm(pre), 1e-30))
     jacobian = inv_length * inv_length * inv_length
-    lam = V.mask_sharpness / jacobian
+    return pre * inv_length, V.mask_sharpness / jacobian, jacobian
+
+
+def _mask_integral(V, axis, sharpness, frame=None):
+    """Integral of the unit SG G(w; axis, sharpness), or of that SG stretched into the lobe's
+    isotropic frame `frame` (``_mask_in_lobe_frame``), against the node's visibility mask
+    normalised to integrate to 1 (times the node's solid angle it is the integral over the
+    node)."""
+    if frame is None:
+        return V.mask_scale * sg.sg_inner_product(axis, sharpness, V.r, V.mask_sharpness)
+    r, lam, jacobian = frame
     scale = V.mask_scale * sg.sg_sphere_integral(V.mask_sharpness) * jacobian / sg.sg_sphere_integral(lam)
-    return scale * sg.sg_inner_product(axis, sharpness, pre * inv_length, lam)
+    return scale * sg.sg_inner_product(axis, sharpness, r, lam)
 
 
-def _product_peak(V, axis, sharpness, stretch):
+def _product_peak(axis, sharpness, frame, stretch):
     """The peak direction of the lobe G(w; axis, sharpness) stretched by `stretch`
     (``sg.WarpStretch``) times the node's visibility mask: the axis of their product in the
-    lobe's isotropic frame (the mask there as in ``_mask_integral``), mapped back."""
-    pre = stretch.pre(V.r)
-    length2 = dr.maximum(dr.squared_norm(pre), 1e-30)
-    lam = V.mask_sharpness * length2 * dr.sqrt(length2)
-    p = sharpness * axis + lam * (pre * dr.rsqrt(length2))
-    return dr.normalize(stretch.post(dr.normalize(p)))
+    lobe's isotropic frame `frame` (``_mask_in_lobe_frame``), mapped back."""
+    r, lam, _ = frame
+    return dr.normalize(stretch.post(dr.normalize(sharpness * axis + lam * r)))
 
 
 def node_estimate(scene, si, data, rec, e, active, visibility):
@@ -327,14 +329,15 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
             add(Ld_omega * f, diffuse_w * V.cos_x_lo * Ld_lo_omega, diffuse_w * V.cos_x_hi * Ld_hi_omega,
                 active & dr.any(rec.diffuse > 0))
         if fx['diffuse_glossy']:
+            frame = _mask_in_lobe_frame(V, rec.lobe_stretch)
             for lam, mu, (lo_k, hi_k) in zip(rec.lobe_sharpness, rec.lobe_amplitude, gx_stretched):
                 # the shape factor where the node holds the lobe, as a triangle takes it at the
                 # lobe's peak over it: at the node's centre, on a receiver seen at grazing (whose
                 # factor grows by orders of magnitude within 20 degrees of its axis) nodes of
                 # 2-16 triangles brought 17-88 % more than their triangles
-                mask = _mask_integral(V, rec.lobe_axis, lam, rec.lobe_stretch)
-                mu_r = mu * held_blend(rec.lobe_shape(_product_peak(V, rec.lobe_axis, lam, rec.lobe_stretch), lam, True),
-                                       V.omega * mask, lam)
+                mask = _mask_integral(V, rec.lobe_axis, lam, frame)
+                peak = _product_peak(rec.lobe_axis, lam, frame, rec.lobe_stretch)
+                mu_r = mu * held_blend(rec.lobe_shape(peak, lam, True), V.omega * mask, lam)
                 add(Ld_omega * H * mu_r * mask, H * mu_r * lo_k * Ld_lo_omega, H_hi * mu_r * hi_k * Ld_hi_omega,
                     active & dr.any(rec.specular > 0) & (mu > 0))
 
@@ -381,7 +384,7 @@ def node_estimate(scene, si, data, rec, e, active, visibility):
                     sums[k] = sums[k] + dr.select(on_t, factor * value, 0.0)
 
             if fx['glossy_diffuse']:
-                mask = V.omega * _mask_integral(V, axis, lam, stretch)
+                mask = V.omega * _mask_integral(V, axis, lam, _mask_in_lobe_frame(V, stretch))
                 term(shape(V.r, stretch, mask), A * diffuse_w * V.cos_x * mask,
                      A_lo * diffuse_w * V.cos_x_lo * gr_lo * omega_lo, A_hi * diffuse_w * V.cos_x_hi * gr_hi * omega_hi,
                      on & dr.any(rec.diffuse > 0))
