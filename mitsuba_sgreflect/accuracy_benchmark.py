@@ -34,13 +34,21 @@ gather pass. A run whose error is within the reference's noise (relative MSE bel
 noise floor, indirect L1 below sqrt(2) times it: then the error against the truth is below the
 reference's own) is flagged in ``below_reference_noise``, not claimed.
 
+The reference's noise adds its own variance to every image's relative MSE (in expectation: the
+image's error and the reference's noise are independent), so the relative MSE **against the
+truth** is estimated as ``rel_mse_vs_truth`` = relative MSE - noise floor. Where that is below
+TRUTH_RESOLUTION of the floor it is not resolved: the column holds that bound and the run is
+flagged ``rel_mse_vs_truth``. Two references of different spp give the same estimate
+(``tests/test_bench.py``), where the relative MSE itself differs by their noise.
+
 Per scene, the path tracer's measured curve (log error against log time, in time order) gives
 the equal-time error ratio (path's error at sgreflect's time / sgreflect's error) and the
 equal-error time ratio (path's time to sgreflect's error / sgreflect's time), interpolated, or
 beyond the curve extrapolated with the slope of its last three runs (the Monte Carlo slope,
 -1 for relative MSE and -1/2 for L1, when those are flat), for the full image's relative MSE
-and the indirect part's relative L1. The goal checked on scenes with glossy caustics (a glossy
-reflector and a diffuse receiver): both ratios >= 10.
+(measured, and against the truth) and the indirect part's relative L1; path runs flagged within
+the reference's noise for an error are left out of its curve. The goal checked on scenes with
+glossy caustics (a glossy reflector and a diffuse receiver): both ratios >= 10.
 
 Writes into ``out_dir``: ``runs.csv`` (``COLUMNS`` + ``pre_*`` pre-render timings from
 ``integ.data.stats``), ``summary.json``, ``plots/<scene>.png``, ``images/<scene>/*.png``,
@@ -74,10 +82,13 @@ PASS_SPP = 256               # path tracer passes (as compare.reference renders 
 PATH_SEED = compare.EQUAL_TIME_SEED + 100_000   # sweep run j uses PATH_SEED + 10_000 j + pass
 GOAL = 10.0                  # both ratios on glossy-caustic scenes
 HTML_VPL_COUNT = 256         # the seminar's VPL count, shown on the page and in the report
-ERRORS = ("rel_mse", "ind_rel_l1")          # the errors the ratios are computed for
-MC_SLOPE = {"rel_mse": -1.0, "ind_rel_l1": -0.5}   # d log(error) / d log(time) for Monte Carlo
+ERRORS = ("rel_mse", "rel_mse_vs_truth", "ind_rel_l1")     # the errors the ratios are computed for
+MC_SLOPE = {"rel_mse": -1.0, "rel_mse_vs_truth": -1.0, "ind_rel_l1": -0.5}  # d log(error) / d log(time)
+TRUTH_RESOLUTION = 0.1       # rel MSE against the truth below this share of the noise floor: unresolved
 MIN_TIMING_S = 0.25          # cheap runs are repeated until they add up to this; fastest counts
-ERROR_LABELS = {"rel_mse": "rel. MSE (full image)", "ind_rel_l1": "rel. L1 (indirect part)",
+ERROR_LABELS = {"rel_mse": "rel. MSE (full image)",
+                "rel_mse_vs_truth": "rel. MSE against the truth (full image, the reference's noise taken out)",
+                "ind_rel_l1": "rel. L1 (indirect part)",
                 "flip": "HDR-FLIP (full image)"}
 
 
@@ -125,8 +136,8 @@ QUICK = Settings(resolution=32, ref_spp=65536, path_max_spp=16384, vpl_counts=(6
                  sweep=QUICK_SWEEP, warm_renders=1)
 
 COLUMNS = ("scene", "method", "knob", "value", "properties", "width", "height", "spp", "time_s",
-           "extra_s", "rel_mse", "ind_rel_l1", "ind_energy", "flip", "below_reference_noise",
-           "ref_spp", "ref_noise_rel_mse", "ref_noise_ind_rel_l1")
+           "extra_s", "rel_mse", "rel_mse_vs_truth", "ind_rel_l1", "ind_energy", "flip",
+           "below_reference_noise", "ref_spp", "ref_noise_rel_mse", "ref_noise_ind_rel_l1")
 STAT_PREFIX = "pre_"         # + a key of integ.data.stats ending in _s (pre-render seconds)
 
 
@@ -253,6 +264,7 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
                    ref_spp=ref.spp, ref_noise_rel_mse=ref.noise_rel_mse,
                    ref_noise_ind_rel_l1=ref.noise_ind_rel_l1,
                    **compare.metrics(img, ref.image, ind, ref.indirect))
+        row["rel_mse_vs_truth"] = error_vs_truth(row["rel_mse"], ref.noise_rel_mse)
         row["below_reference_noise"] = below_noise(row, ref)
         row.update({STAT_PREFIX + k: v for k, v in (stats or {}).items() if k.endswith("_s")})
         run.rows.append(row)
@@ -353,12 +365,25 @@ def _has_glossy_caustics(scene):
                                                  for f in flags)
 
 
+def error_vs_truth(rel_mse, noise_rel_mse):
+    """The relative MSE against the truth of an image whose relative MSE against the reference
+    is ``rel_mse``: that less the reference's noise floor, and at least TRUTH_RESOLUTION of the
+    floor (below it the floor's estimate does not resolve it)."""
+    return max(rel_mse - noise_rel_mse, TRUTH_RESOLUTION * noise_rel_mse)
+
+
 def below_noise(row, ref):
     """'no', or the errors of ``row`` that the reference's noise could account for ('+'-joined)."""
     flagged = [name for name, value, floor in (
         ("rel_mse", row["rel_mse"], 2.0 * ref.noise_rel_mse),
+        ("rel_mse_vs_truth", row["rel_mse"], (1.0 + TRUTH_RESOLUTION) * ref.noise_rel_mse),
         ("ind_rel_l1", row["ind_rel_l1"], math.sqrt(2.0) * ref.noise_ind_rel_l1)) if value < floor]
     return "+".join(flagged) or "no"
+
+
+def flagged(row, metric):
+    """Whether ``row``'s ``metric`` is within the reference's noise (``below_noise``)."""
+    return metric in row["below_reference_noise"].split("+")
 
 
 # --- equal time and equal error on the path tracer's curve --------------------------------------
@@ -408,8 +433,8 @@ def path_time_for(points, e, mc_slope):
     return math.exp(lt[i - 1] + frac * (lt[i] - lt[i - 1])), "interpolated"
 
 
-BRIEF_KEYS = ("spp", "time_s", "extra_s", "rel_mse", "ind_rel_l1", "ind_energy", "flip",
-              "below_reference_noise")
+BRIEF_KEYS = ("spp", "time_s", "extra_s", "rel_mse", "rel_mse_vs_truth", "ind_rel_l1", "ind_energy",
+              "flip", "below_reference_noise")
 
 
 def summarize(run, glossy_caustics):
@@ -419,7 +444,7 @@ def summarize(run, glossy_caustics):
     path = [r for r in run.rows if r["method"] == "path"]
     ratios = {}
     for metric in ERRORS:
-        points = [(r["time_s"], r[metric]) for r in path]
+        points = [(r["time_s"], r[metric]) for r in path if not flagged(r, metric)]
         e_path, how_t = path_error_at(points, sg["time_s"], MC_SLOPE[metric])
         t_path, how_e = path_time_for(points, sg[metric], MC_SLOPE[metric])
         ratios[metric] = dict(path_error_at_equal_time=e_path,
@@ -463,7 +488,7 @@ def verdict(summary):
         status = "goal met" if worst >= GOAL else (f"goal NOT met, short by {GOAL / worst:.3g}x "
                                                    f"(needs >= {GOAL:g}x for both)")
         text = f"{ERROR_LABELS[metric]}: {status}: {ratios}"
-        if metric in summary["sgreflect"]["below_reference_noise"]:
+        if flagged(summary["sgreflect"], metric):
             text += "; sgreflect's error is within the reference's noise, so these ratios are lower bounds"
         lines.append(text)
     return lines
@@ -645,13 +670,14 @@ def write_report(runs, settings, path, wall_s, command):
             lines += [f"VPL baseline at {s['vpl_count']} VPLs: {v['time_s']:.3g} s, rel MSE "
                       f"{v['rel_mse']:.3g}, indirect rel L1 {v['ind_rel_l1']:.3g}, energy "
                       f"{v['ind_energy']:.3f}, FLIP {v['flip']:.3f}.", ""]
-        lines += ["| method | knob | value | spp | time [s] | extra [s] | rel MSE | ind. rel L1 "
-                  "| ind. energy | FLIP | within ref. noise |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += ["| method | knob | value | spp | time [s] | extra [s] | rel MSE | rel MSE vs truth "
+                  "| ind. rel L1 | ind. energy | FLIP | within ref. noise |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in run.rows:
             lines.append(f"| {r['method']} | {r['knob']} | {r['value']} | {r['spp']} "
                          f"| {r['time_s']:.3g} | {r['extra_s']:.3g} | {r['rel_mse']:.3g} "
-                         f"| {r['ind_rel_l1']:.3g} | {r['ind_energy']:.3f} | {r['flip']:.4f} "
-                         f"| {r['below_reference_noise']} |")
+                         f"| {r['rel_mse_vs_truth']:.3g} | {r['ind_rel_l1']:.3g} | {r['ind_energy']:.3f} "
+                         f"| {r['flip']:.4f} | {r['below_reference_noise']} |")
     path.write_text("\n".join(lines) + "\n")
 
 
