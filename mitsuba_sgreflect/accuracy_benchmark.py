@@ -376,7 +376,7 @@ def below_noise(row, ref):
     """'no', or the errors of ``row`` that the reference's noise could account for ('+'-joined)."""
     flagged = [name for name, value, floor in (
         ("rel_mse", row["rel_mse"], 2.0 * ref.noise_rel_mse),
-        ("rel_mse_vs_truth", row["rel_mse"], (1.0 + TRUTH_RESOLUTION) * ref.noise_rel_mse),
+        ("rel_mse_vs_truth", row["rel_mse"] - ref.noise_rel_mse, TRUTH_RESOLUTION * ref.noise_rel_mse),
         ("ind_rel_l1", row["ind_rel_l1"], math.sqrt(2.0) * ref.noise_ind_rel_l1)) if value < floor]
     return "+".join(flagged) or "no"
 
