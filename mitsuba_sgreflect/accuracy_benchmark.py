@@ -3,14 +3,13 @@
 For every scene (``scenes/*.xml`` unless named):
 
 - **Reference**: Mitsuba's ``path`` at ``max_depth=3`` (direct + one bounce) and ``max_depth=2``
-  (direct only) at ``ref_spp``, through ``compare.reference`` and its cache; the indirect part is
-  md3 - md2 with the same seeds. ``path`` rather than ``ptracer``: on the shipped glossy scenes
-  ptracer's relative MSE x time was 3.5-100x worse. Its **noise** is estimated from
-  ``noise_passes`` independent passes (seeds ``compare.REF_SEED + i``: the reference's own first
-  passes when they have 256 spp): the per-pixel variance of a pass, scaled to ``ref_spp``, gives the
-  relative MSE a perfect image would show against this reference (``ref_noise_rel_mse``) and the
-  relative L1 of the indirect part likewise (``ref_noise_ind_rel_l1``, Gaussian: sqrt(2/pi) sigma).
-  It is cached beside the reference as ``<scene>_md3_spp<N>_noise<K>x<M>_<key>.json``.
+  (direct only) at ``ref_spp``, with its noise floors, through ``compare.measured_reference`` and
+  its cache; the indirect part is md3 - md2 with the same seeds. ``path`` rather than
+  ``ptracer``: on the shipped glossy scenes ptracer's relative MSE x time was 3.5-100x worse. Its
+  **noise** is estimated from ``noise_passes`` independent passes: the per-pixel variance of a
+  pass, scaled to ``ref_spp``, gives the relative MSE a perfect image would show against this
+  reference (``ref_noise_rel_mse``) and the relative L1 of the indirect part likewise
+  (``ref_noise_ind_rel_l1``, Gaussian: sqrt(2/pi) sigma).
 - **sgreflect** (fresh integrator per run, ``mi.load_dict``): the defaults and one knob at a time
   (``SWEEP``). Its direct pass gets the spp of ``compare.balanced_spp`` (the lowest time x
   error, from the defaults at the scene's own spp: the ``spp`` row), the same for every run of
@@ -34,12 +33,10 @@ gather pass. A run whose error is within the reference's noise (relative MSE bel
 noise floor, indirect L1 below sqrt(2) times it: then the error against the truth is below the
 reference's own) is flagged in ``below_reference_noise``, not claimed.
 
-The reference's noise adds its own variance to every image's relative MSE (in expectation: the
-image's error and the reference's noise are independent), so the relative MSE **against the
-truth** is estimated as ``rel_mse_vs_truth`` = relative MSE - noise floor. Where that is below
-TRUTH_RESOLUTION of the floor it is not resolved: the column holds that bound and the run is
-flagged ``rel_mse_vs_truth``. Two references of different spp give the same estimate
-(``tests/test_bench.py``), where the relative MSE itself differs by their noise.
+The relative MSE **against the truth**, ``rel_mse_vs_truth``, is the relative MSE less the
+reference's noise floor (``compare.error_vs_truth``); where that is below
+``compare.TRUTH_RESOLUTION`` of the floor it is not resolved: the column holds that bound and the
+run is flagged ``rel_mse_vs_truth``.
 
 Per scene, the path tracer's measured curve (log error against log time, in time order) gives
 the equal-time error ratio (path's error at sgreflect's time / sgreflect's error) and the
@@ -78,13 +75,12 @@ from .integrator import PROPERTIES
 from .vpl_baseline import VPLBaseline
 
 SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
-PASS_SPP = 256               # path tracer passes (as compare.reference renders its reference)
+PASS_SPP = compare.REF_PASS_SPP   # path tracer passes, as the reference's
 PATH_SEED = compare.EQUAL_TIME_SEED + 100_000   # sweep run j uses PATH_SEED + 10_000 j + pass
 GOAL = 10.0                  # both ratios on glossy-caustic scenes
 HTML_VPL_COUNT = 256         # the seminar's VPL count, shown on the page and in the report
 ERRORS = ("rel_mse", "rel_mse_vs_truth", "ind_rel_l1")     # the errors the ratios are computed for
 MC_SLOPE = {"rel_mse": -1.0, "rel_mse_vs_truth": -1.0, "ind_rel_l1": -0.5}  # d log(error) / d log(time)
-TRUTH_RESOLUTION = 0.1       # rel MSE against the truth below this share of the noise floor: unresolved
 MIN_TIMING_S = 0.25          # cheap runs are repeated until they add up to this; fastest counts
 ERROR_LABELS = {"rel_mse": "rel. MSE (full image)",
                 "rel_mse_vs_truth": "rel. MSE against the truth (full image, the reference's noise taken out)",
@@ -141,65 +137,6 @@ COLUMNS = ("scene", "method", "knob", "value", "properties", "width", "height", 
 STAT_PREFIX = "pre_"         # + a key of integ.data.stats ending in _s (pre-render seconds)
 
 
-# --- the reference and its noise ---------------------------------------------------------------
-
-@dataclass
-class Reference:
-    """``path`` md3 (``image``) and its indirect part md3 - md2, with their noise floors."""
-    image: np.ndarray
-    indirect: np.ndarray
-    spp: int
-    time_s: float             # md3 + md2 render time when first computed
-    noise_rel_mse: float      # relative MSE of this reference against the truth (expected)
-    noise_ind_rel_l1: float   # relative L1 of its indirect part against the truth (expected)
-
-
-def reference(scene_path, params, spp, cache_dir, passes=16, progress=True):
-    """The cached ``compare.reference`` images (md3, md2) and the noise floors, from ``passes``
-    passes of min(256, spp // passes) spp (cached as JSON beside the references)."""
-    ref3 = compare.reference(scene_path, spp, 3, cache_dir, params, progress=progress)
-    ref2 = compare.reference(scene_path, spp, 2, cache_dir, params, progress=progress)
-    indirect = ref3.image - ref2.image
-    pass_spp = max(1, min(PASS_SPP, spp // passes))
-    noise_file = None
-    if cache_dir is not None:
-        scene = compare.load_scene(scene_path, params)
-        key = compare.cache_key(scene_path, spp, 3, compare.film_size(scene), params)[:20]
-        noise_file = (Path(cache_dir) /
-                      f"{Path(scene_path).stem}_md3_spp{spp}_noise{passes}x{pass_spp}_{key}.json")
-    if noise_file is not None and noise_file.is_file():
-        noise = json.loads(noise_file.read_text())
-    else:
-        noise = _reference_noise(scene_path, params, spp, passes, pass_spp, ref3.image, indirect)
-        if noise_file is not None:
-            noise_file.write_text(json.dumps(noise, indent=1))
-    return Reference(ref3.image, indirect, spp, ref3.time_s + ref2.time_s,
-                     noise["noise_rel_mse"], noise["noise_ind_rel_l1"])
-
-
-def _reference_noise(scene_path, params, spp, passes, pass_spp, image, indirect):
-    """Noise floors of a ``spp`` reference: the variance over ``passes`` seeded passes of
-    ``pass_spp`` (md3 and md3 - md2), times pass_spp / spp, against ``image`` / ``indirect``."""
-    scene = compare.load_scene(scene_path, params)
-    path3, path2 = (mi.load_dict({"type": "path", "max_depth": d}) for d in (3, 2))
-    sums = np.zeros((2, 2) + image.shape)           # [md3, indirect] x [sum, sum of squares]
-    t0 = time.perf_counter()
-    for i in range(passes):
-        img3, _ = compare.timed_render(scene, path3, spp=pass_spp, seed=compare.REF_SEED + i)
-        img2, _ = compare.timed_render(scene, path2, spp=pass_spp, seed=compare.REF_SEED + i)
-        for j, x in enumerate((img3.astype(np.float64), (img3 - img2).astype(np.float64))):
-            sums[j, 0] += x
-            sums[j, 1] += x * x
-    sigma = np.sqrt(np.maximum((sums[:, 1] - sums[:, 0] ** 2 / passes) / (passes - 1), 0.0)
-                    * (pass_spp / spp))           # per-pixel standard deviation of the reference
-    # An image off by one sigma everywhere has the expected relative MSE; |N(0, s)| = sqrt(2/pi) s.
-    return dict(noise_rel_mse=compare.relative_mse(image + sigma[0], image),
-                noise_ind_rel_l1=math.sqrt(2 / math.pi) * compare.relative_l1(indirect + sigma[1],
-                                                                              indirect),
-                passes=passes, pass_spp=pass_spp, spp=spp, seconds=time.perf_counter() - t0,
-                mitsuba=mi.__version__, variant=mi.variant())
-
-
 # --- the runs ----------------------------------------------------------------------------------
 
 def sweep_configs(sweep):
@@ -237,7 +174,7 @@ class SceneRun:
     page (name -> (image, indirect, row)) and the summary (see ``summarize``)."""
     name: str
     size: tuple
-    ref: Reference
+    ref: compare.Reference
     rows: list = field(default_factory=list)
     images: dict = field(default_factory=dict)
     summary: dict = field(default_factory=dict)
@@ -248,7 +185,7 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
     """Every run of one scene (see the module docstring); returns a ``SceneRun``."""
     scene_path = Path(scene_path)
     params = _size_params(scene_path, settings.resolution)
-    ref = reference(scene_path, params, settings.ref_spp, cache_dir, settings.noise_passes, progress)
+    ref = compare.measured_reference(scene_path, settings.ref_spp, cache_dir, params, settings.noise_passes, progress)
     scene = compare.load_scene(scene_path, params)
     run = SceneRun(scene_path.stem, compare.film_size(scene), ref)
     configs = sweep_configs(settings.sweep)
@@ -264,7 +201,7 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
                    ref_spp=ref.spp, ref_noise_rel_mse=ref.noise_rel_mse,
                    ref_noise_ind_rel_l1=ref.noise_ind_rel_l1,
                    **compare.metrics(img, ref.image, ind, ref.indirect))
-        row["rel_mse_vs_truth"] = error_vs_truth(row["rel_mse"], ref.noise_rel_mse)
+        row["rel_mse_vs_truth"] = compare.error_vs_truth(row["rel_mse"], ref.noise_rel_mse)
         row["below_reference_noise"] = below_noise(row, ref)
         row.update({STAT_PREFIX + k: v for k, v in (stats or {}).items() if k.endswith("_s")})
         run.rows.append(row)
@@ -296,7 +233,7 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
         probe_ind = renders[-1][1]
         spp, run.direct_note = compare.balanced_spp(
             scene, mi.load_dict({"type": "sgreflect"}), spp, probe["time_s"],
-            compare.relative_mse(ref.image - ref.indirect + probe_ind, ref.image), ref.image)
+            compare.relative_mse(ref.direct + probe_ind, ref.image), ref.image)
     if spp == probe["spp"]:              # the probe is the defaults run
         probe.update(knob="defaults", value="-")
         configs = configs[1:]
@@ -365,20 +302,12 @@ def _has_glossy_caustics(scene):
                                                  for f in flags)
 
 
-def error_vs_truth(rel_mse, noise_rel_mse):
-    """The relative MSE against the truth of an image whose relative MSE against the reference
-    is ``rel_mse``: that less the reference's noise floor, and at least TRUTH_RESOLUTION of the
-    floor (below it the floor's estimate does not resolve it)."""
-    return max(rel_mse - noise_rel_mse, TRUTH_RESOLUTION * noise_rel_mse)
-
-
 def below_noise(row, ref):
     """'no', or the errors of ``row`` that the reference's noise could account for ('+'-joined)."""
-    flagged = [name for name, value, floor in (
-        ("rel_mse", row["rel_mse"], 2.0 * ref.noise_rel_mse),
-        ("rel_mse_vs_truth", row["rel_mse"] - ref.noise_rel_mse, TRUTH_RESOLUTION * ref.noise_rel_mse),
-        ("ind_rel_l1", row["ind_rel_l1"], math.sqrt(2.0) * ref.noise_ind_rel_l1)) if value < floor]
-    return "+".join(flagged) or "no"
+    within = {"rel_mse": row["rel_mse"] < 2.0 * ref.noise_rel_mse,
+              "rel_mse_vs_truth": not compare.resolved(row["rel_mse"], ref.noise_rel_mse),
+              "ind_rel_l1": row["ind_rel_l1"] < math.sqrt(2.0) * ref.noise_ind_rel_l1}
+    return "+".join(name for name, yes in within.items() if yes) or "no"
 
 
 def flagged(row, metric):

@@ -5,11 +5,18 @@ measured after ``dr.eval`` + ``dr.sync_thread``. The reference is Mitsuba's ``pa
 ``max_depth=3`` (direct + one bounce); its indirect part is ``path`` md3 − md2 rendered with the
 same seeds (so the two share their camera paths and the difference is non-negative).
 
+The reference's own noise adds its variance to every image's relative MSE against it (the
+image's error and the reference's noise are independent). Its **noise floor** is estimated from
+the variance of seeded passes (``measured_reference``), and the relative MSE **against the truth**
+is the relative MSE less that floor (``error_vs_truth``), not resolved below TRUTH_RESOLUTION of
+it; ``tests/test_bench.py`` checks that two references of different spp give the same estimate.
+
 FLIP is HDR-FLIP (``flip_evaluator``) on the linear images, with the exposure range that FLIP
 derives from the reference, so that every method in one comparison is judged on the same scale.
 """
 import hashlib
 import json
+import math
 import re
 import time
 import xml.etree.ElementTree as ET
@@ -26,6 +33,9 @@ from . import image_io
 
 REF_SEED = 1_000_000   # reference passes use seeds REF_SEED, REF_SEED + 1, ...
 EQUAL_TIME_SEED = 2_000_000   # equal-time path render: independent of the reference's samples
+REF_PASS_SPP = 256     # the reference's passes (``reference``) and its noise passes (``measured_reference``)
+NOISE_PASSES = 16      # passes the reference's noise floor is estimated from
+TRUTH_RESOLUTION = 0.1   # a rel MSE against the truth below this share of the noise floor: unresolved
 
 
 # --- metrics ---------------------------------------------------------------------------------
@@ -174,7 +184,7 @@ def cache_key(scene_path, spp, max_depth, resolution, params=None):
     return h.hexdigest()
 
 
-def reference(scene_path, spp, max_depth, cache_dir, params=None, pass_spp=256, progress=True):
+def reference(scene_path, spp, max_depth, cache_dir, params=None, pass_spp=REF_PASS_SPP, progress=True):
     """Mitsuba ``path`` render at ``max_depth`` and ``spp``, averaged over seeded passes of at most
     ``pass_spp`` (seeds REF_SEED + i), cached in ``cache_dir`` as EXR + JSON (None: no cache).
 
@@ -204,6 +214,80 @@ def reference(scene_path, spp, max_depth, cache_dir, params=None, pass_spp=256, 
                                              params={k: str(v) for k, v in (params or {}).items()},
                                              mitsuba=mi.__version__, variant=mi.variant()), indent=1))
     return result
+
+
+# --- the reference and its noise -------------------------------------------------------------
+
+@dataclass
+class Reference:
+    """``path`` md3 (``image``), md2 (``direct``) and the indirect part md3 - md2 (all (H, W, 3)),
+    with their noise floors: the errors a perfect image would show against this reference."""
+    image: np.ndarray
+    direct: np.ndarray
+    indirect: np.ndarray
+    spp: int
+    time_s: float             # md3 + md2 render time when first computed
+    cached: bool
+    noise_rel_mse: float      # relative MSE of this reference against the truth (expected)
+    noise_ind_rel_l1: float   # relative L1 of its indirect part against the truth (expected)
+
+
+def measured_reference(scene_path, spp, cache_dir, params=None, passes=NOISE_PASSES, progress=True):
+    """The cached references md3 and md2 at ``spp`` (``reference``) and their noise floors,
+    estimated from ``passes`` passes of min(REF_PASS_SPP, spp // passes) spp with seeds REF_SEED + i
+    (the reference's own first passes where they have REF_PASS_SPP spp), cached beside them as
+    ``<scene>_md3_spp<N>_noise<K>x<M>_<key>.json``. Returns a ``Reference``."""
+    ref3 = reference(scene_path, spp, 3, cache_dir, params, progress=progress)
+    ref2 = reference(scene_path, spp, 2, cache_dir, params, progress=progress)
+    indirect = ref3.image - ref2.image
+    pass_spp = max(1, min(REF_PASS_SPP, spp // passes))
+    noise_file = None
+    if cache_dir is not None:
+        key = cache_key(scene_path, spp, 3, film_size(load_scene(scene_path, params)), params)[:20]
+        noise_file = Path(cache_dir) / f"{Path(scene_path).stem}_md3_spp{spp}_noise{passes}x{pass_spp}_{key}.json"
+    if noise_file is not None and noise_file.is_file():
+        noise = json.loads(noise_file.read_text())
+    else:
+        noise = _reference_noise(scene_path, params, spp, passes, pass_spp, ref3.image, indirect)
+        if noise_file is not None:
+            noise_file.write_text(json.dumps(noise, indent=1))
+    return Reference(ref3.image, ref2.image, indirect, spp, ref3.time_s + ref2.time_s, ref3.cached and ref2.cached,
+                     noise["noise_rel_mse"], noise["noise_ind_rel_l1"])
+
+
+def _reference_noise(scene_path, params, spp, passes, pass_spp, image, indirect):
+    """Noise floors of a ``spp`` reference: the variance over ``passes`` seeded passes of
+    ``pass_spp`` (md3 and md3 - md2), times pass_spp / spp, against ``image`` / ``indirect``."""
+    scene = load_scene(scene_path, params)
+    path3, path2 = (mi.load_dict({"type": "path", "max_depth": d}) for d in (3, 2))
+    sums = np.zeros((2, 2) + image.shape)           # [md3, indirect] x [sum, sum of squares]
+    t0 = time.perf_counter()
+    for i in range(passes):
+        img3, _ = timed_render(scene, path3, spp=pass_spp, seed=REF_SEED + i)
+        img2, _ = timed_render(scene, path2, spp=pass_spp, seed=REF_SEED + i)
+        for j, x in enumerate((img3.astype(np.float64), (img3 - img2).astype(np.float64))):
+            sums[j, 0] += x
+            sums[j, 1] += x * x
+    sigma = np.sqrt(np.maximum((sums[:, 1] - sums[:, 0] ** 2 / passes) / (passes - 1), 0.0)
+                    * (pass_spp / spp))           # per-pixel standard deviation of the reference
+    # An image off by one sigma everywhere has the expected relative MSE; |N(0, s)| = sqrt(2/pi) s.
+    return dict(noise_rel_mse=relative_mse(image + sigma[0], image),
+                noise_ind_rel_l1=math.sqrt(2 / math.pi) * relative_l1(indirect + sigma[1], indirect),
+                passes=passes, pass_spp=pass_spp, spp=spp, seconds=time.perf_counter() - t0,
+                mitsuba=mi.__version__, variant=mi.variant())
+
+
+def error_vs_truth(rel_mse, noise_rel_mse):
+    """The relative MSE against the truth of an image whose relative MSE against the reference
+    is ``rel_mse``: that less the reference's noise floor (the image's error and the reference's
+    noise are independent, so their variances add), and at least TRUTH_RESOLUTION of the floor
+    (below it the floor's estimate does not resolve it)."""
+    return max(rel_mse - noise_rel_mse, TRUTH_RESOLUTION * noise_rel_mse)
+
+
+def resolved(rel_mse, noise_rel_mse):
+    """Whether ``error_vs_truth`` resolves this relative MSE (is not its lower clamp)."""
+    return rel_mse - noise_rel_mse >= TRUTH_RESOLUTION * noise_rel_mse
 
 
 # --- the comparison --------------------------------------------------------------------------
@@ -236,12 +320,13 @@ class Comparison:
     images: dict = field(default_factory=dict)
     rows: list = field(default_factory=list)   # reference, own integrator, equal-time path
     notes: list = field(default_factory=list)  # warnings printed under the table
+    noise_rel_mse: float = None                # the reference's noise floor (``measured_reference``)
 
     COLUMNS = (("method", "{}"), ("spp", "{:d}"), ("time_s", "{:.3f}"), ("compile_s", "{:.3f}"),
-               ("rel_mse", "{:.3e}"), ("flip", "{:.4f}"), ("ind_rel_l1", "{:.4f}"),
-               ("ind_energy", "{:.4f}"))
-    HEADERS = ("method", "spp", "time [s]", "compile [s]", "rel MSE", "FLIP", "ind. rel L1",
-               "ind. energy")
+               ("rel_mse", "{:.3e}"), ("rel_mse_vs_truth", "{:.3e}"), ("flip", "{:.4f}"),
+               ("ind_rel_l1", "{:.4f}"), ("ind_energy", "{:.4f}"))
+    HEADERS = ("method", "spp", "time [s]", "compile [s]", "rel MSE", "vs truth", "FLIP",
+               "ind. rel L1", "ind. energy")
 
     def table(self):
         """The metrics as an aligned text table (``-`` where a value does not apply)."""
@@ -264,7 +349,8 @@ class Comparison:
             image_io.write_exr(out_dir / f"{name}.exr", img)
         (out_dir / "table.txt").write_text(self.table() + "\n")
         (out_dir / "metrics.json").write_text(json.dumps(
-            dict(scene=self.scene, resolution=list(self.resolution), rows=self.rows), indent=1))
+            dict(scene=self.scene, resolution=list(self.resolution), ref_noise_rel_mse=self.noise_rel_mse,
+                 rows=self.rows), indent=1))
         comparison_figure(self, out_dir / "comparison.png", exposure)
         return out_dir
 
@@ -314,7 +400,9 @@ def balanced_spp(scene, integ, spp, probe_s, indirect_rel_mse, ref, max_factor=6
 def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True, balance=True):
     """Render ``scene_path`` with its own integrator and with Mitsuba's ``path`` and measure both.
 
-    Steps: references ``path`` md3 and md2 at ``ref_spp`` (cached, see ``reference``); the
+    Steps: references ``path`` md3 and md2 at ``ref_spp`` and their noise floor (cached, see
+    ``measured_reference``; every rel MSE is given against the truth as well, ``error_vs_truth``,
+    and the note under the table says what the reference's noise does to the ratio); the
     scene's integrator at its spp (compile); when it is sgreflect (has ``properties()``) and
     with ``balance``, once more (its indirect part: the image minus its direct pass, the same
     seeded Monte Carlo) to choose the direct pass's spp from ``balanced_spp`` instead of the
@@ -330,12 +418,9 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
     if integ is None:
         raise ValueError(f"{scene_path} has no <integrator>")
     spp = scene_spp(scene)
-    steps = tqdm(total=5, desc="compare", unit="step", disable=not progress, leave=False)
+    steps = tqdm(total=4, desc="compare", unit="step", disable=not progress, leave=False)
 
-    ref3 = reference(scene_path, ref_spp, 3, cache_dir, params, progress=progress)
-    steps.update()
-    ref2 = reference(scene_path, ref_spp, 2, cache_dir, params, progress=progress)
-    ref_ind = ref3.image - ref2.image
+    ref = measured_reference(scene_path, ref_spp, cache_dir, params, progress=progress)
     steps.update()
 
     has_props = hasattr(integ, "properties")
@@ -351,7 +436,7 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
             probe, probe_s = timed_render(scene, spp=spp)      # the indirect pass and a direct pass at spp
             compile_s = first_s - probe_s
             spp, note = balanced_spp(scene, integ, spp, probe_s,
-                                     relative_mse(ref2.image + indirect_part(probe, spp), ref3.image), ref3.image)
+                                     relative_mse(ref.direct + indirect_part(probe, spp), ref.image), ref.image)
             notes.append(note)
     own, warm_s = timed_render(scene, spp=spp)
     if has_props:
@@ -368,26 +453,42 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
 
     res = Comparison(str(scene_path), film_size(scene), "sgreflect" if has_props else "scene_integrator",
                      notes=notes)
-    res.images = {"reference": ref3.image, "reference_md2": ref2.image,
-                  "reference_indirect": ref_ind, res.own: own,
+    res.images = {"reference": ref.image, "reference_md2": ref.direct,
+                  "reference_indirect": ref.indirect, res.own: own,
                   "path_equal_time": eq3, "path_equal_time_indirect": eq_ind}
     if own_ind is not None:
         res.images["sgreflect_indirect"] = own_ind
     res.rows = [
-        dict(method=f"reference path md3{' (cached)' if ref3.cached else ''}", spp=ref_spp,
-             time_s=ref3.time_s),
+        dict(method=f"reference path md3 + md2{' (cached)' if ref.cached else ''}", spp=ref_spp,
+             time_s=ref.time_s),
         dict(method=own_name, spp=spp, time_s=warm_s,
              compile_s=max(first_s - warm_s if compile_s is None else compile_s, 0.0),
-             **metrics(own, ref3.image, own_ind, ref_ind)),
+             **metrics(own, ref.image, own_ind, ref.indirect)),
         dict(method="path md3, equal time", spp=eq_spp, time_s=eq.time_s,
-             **metrics(eq3, ref3.image, eq_ind, ref_ind)),
+             **metrics(eq3, ref.image, eq_ind, ref.indirect)),
     ]
+    res.noise_rel_mse = ref.noise_rel_mse
+    for row in res.rows[1:]:
+        row["rel_mse_vs_truth"] = error_vs_truth(row["rel_mse"], ref.noise_rel_mse)
+    res.notes.append(truth_note(res.rows[1], res.rows[2], ref.noise_rel_mse))
     if eq_spp > ref_spp / 4:
         res.notes.append(f"the equal-time path render ({eq_spp} spp) is not much less noisy than "
                          f"the reference ({ref_spp} spp): raise the reference spp to trust its errors")
     steps.update()
     steps.close()
     return res
+
+
+def truth_note(own, path, noise_rel_mse):
+    """The line under ``compare``'s table on the reference's noise: its floor, and the path
+    tracer's rel MSE over the own integrator's, as measured and against the truth (rows with
+    ``rel_mse`` and ``rel_mse_vs_truth``)."""
+    text = (f"the reference's noise floor (the rel MSE a perfect image would show) is {noise_rel_mse:.2e}; "
+            f"path / {own['method']}, rel MSE at equal time: {path['rel_mse'] / own['rel_mse']:.2f}x measured")
+    if not resolved(own["rel_mse"], noise_rel_mse):
+        return (text + f", against the truth at least {path['rel_mse_vs_truth'] / own['rel_mse_vs_truth']:.2f}x "
+                "(the image's error is within the reference's noise: raise the reference spp to resolve it)")
+    return text + f", {path['rel_mse_vs_truth'] / own['rel_mse_vs_truth']:.2f}x against the truth"
 
 
 def comparison_figure(res, path, exposure=0.0):

@@ -67,18 +67,19 @@ def test_report_page_and_ratios(tiny_run):
 
 def test_the_error_against_the_truth_does_not_depend_on_the_references_noise(tmp_path):
     """An image's rel MSE against a reference counts the reference's noise too; less the
-    reference's noise floor (``ab.error_vs_truth``) it estimates the error against the truth,
+    reference's noise floor (``compare.error_vs_truth``) it estimates the error against the truth,
     which must not depend on the reference. A path image at 256 spp against references of 1024
     and 16384 spp (64 x 64; the first one's noise is a quarter of the image's error, as in the
     benchmark's hard cases): over eight image seeds the rel MSE differed by 1.16-1.30x, the
     estimates by 0.95-1.05x."""
     scene_path, params = SCENES / "seminar_triangle_glossy.xml", {"resx": 64, "resy": 64}
-    refs = [ab.reference(scene_path, params, spp, tmp_path, passes=8, progress=False) for spp in (1024, 16384)]
+    refs = [compare.measured_reference(scene_path, spp, tmp_path, params, passes=8, progress=False)
+            for spp in (1024, 16384)]
     scene = compare.load_scene(scene_path, params)
     img, _ = compare.timed_render(scene, mi.load_dict({"type": "path", "max_depth": 3}), spp=256,
                                   seed=ab.PATH_SEED)
     measured = [compare.relative_mse(img, r.image) for r in refs]
-    truth = [ab.error_vs_truth(m, r.noise_rel_mse) for m, r in zip(measured, refs)]
+    truth = [compare.error_vs_truth(m, r.noise_rel_mse) for m, r in zip(measured, refs)]
     assert measured[0] > 1.1 * measured[1], measured
     assert truth[0] == pytest.approx(truth[1], rel=0.1), (measured, truth)
 

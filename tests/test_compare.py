@@ -98,14 +98,18 @@ def test_cli_compare(tmp_path, capsys):
     argv = ["compare", str(SCENE), "--ref-spp", "16", "--out", str(out),
             "--cache", str(tmp_path / "cache"), *TINY]
     assert cli.main(argv) == 0
-    assert "path md3, equal time" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "path md3, equal time" in printed and "against the truth" in printed
     for name in ("comparison.png", "table.txt", "reference.exr", "reference_indirect.exr",
                  "sgreflect.exr", "sgreflect_indirect.exr", "path_equal_time.exr"):
         assert (out / name).is_file(), name
-    rows = json.loads((out / "metrics.json").read_text())["rows"]
-    for row in rows[1:]:
-        for k in ("time_s", "rel_mse", "flip", "ind_rel_l1", "ind_energy"):
+    metrics = json.loads((out / "metrics.json").read_text())
+    floor = metrics["ref_noise_rel_mse"]
+    assert floor > 0
+    for row in metrics["rows"][1:]:
+        for k in ("time_s", "rel_mse", "rel_mse_vs_truth", "flip", "ind_rel_l1", "ind_energy"):
             assert np.isfinite(row[k]), (row["method"], k)
+        assert row["rel_mse_vs_truth"] == pytest.approx(compare.error_vs_truth(row["rel_mse"], floor))
 
 
 def test_cli_bad_input(tmp_path, capsys):
