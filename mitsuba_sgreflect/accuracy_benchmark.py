@@ -121,7 +121,7 @@ class Settings:
     vpl_counts: tuple
     sweep: dict
     warm_renders: int
-    noise_passes: int = 16
+    noise_passes: int = compare.NOISE_PASSES
     balance: bool = True
 
 
