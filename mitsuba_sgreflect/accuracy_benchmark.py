@@ -21,7 +21,8 @@ For every scene (``scenes/*.xml`` unless named):
   sgreflect's direct spp.
 
 Every run: the warm time ``time_s`` in seconds (the fastest of ``warm_renders`` renders after
-the first, more for runs under MIN_TIMING_S; until the image is on the host), ``extra_s`` = first render minus warm (pre-render
+the first, more for runs under MIN_TIMING_S; the defaults' the faster of that and the same
+again after the sweep; until the image is on the host), ``extra_s`` = first render minus warm (pre-render
 analysis and kernel compilation: a kernel compiles once per process, so only the first run that
 needs it pays, and Dr.Jit's disk cache can make it near zero), relative MSE (eps 0.01) and HDR-FLIP
 of the full image, relative L1 and energy ratio of the indirect part (``compare.metrics``).
@@ -168,6 +169,17 @@ def _fastest(render, repeats):
     return results[-1], min(r[-1] for r in results)
 
 
+def _sgreflect_run(scene, props, spp, warm_renders):
+    """A fresh sgreflect with ``props`` rendered at ``spp``: (first render's seconds, the image,
+    the warm time: the fastest of ``warm_renders`` after the first (``_fastest``), the
+    integrator's pre-render stats)."""
+    integ = mi.load_dict({"type": "sgreflect", **props})
+    render = partial(compare.timed_render, scene, integ, spp=spp)
+    first_s = render()[1]
+    (img, _), warm_s = _fastest(render, warm_renders)
+    return first_s, img, warm_s, integ.data.stats
+
+
 @dataclass
 class SceneRun:
     """One scene's runs (``rows``: dicts with ``COLUMNS``), reference, the images shown on the
@@ -219,12 +231,9 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
         return direct_only[spp]
 
     def sgreflect(knob, value, props, spp):
-        integ = mi.load_dict({"type": "sgreflect", **props})
-        render = partial(compare.timed_render, scene, integ, spp=spp)
-        first_s = render()[1]
-        (img, _), warm_s = _fastest(render, settings.warm_renders)
+        first_s, img, warm_s, stats = _sgreflect_run(scene, props, spp, settings.warm_renders)
         return record("sgreflect", knob, value, props, spp, warm_s, first_s - warm_s, img,
-                      img - direct_image(spp), integ.data.stats)
+                      img - direct_image(spp), stats)
 
     # sgreflect: the defaults at the scene's spp, to balance the direct pass; then the sweep.
     spp = compare.scene_spp(scene)
@@ -240,8 +249,13 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
         bar.total -= 1
     for knob, value, props in configs:
         sgreflect(knob, value, props, spp)
+    # The defaults' time is the path tracer's equal-time target and the point every ratio is
+    # read at, and a passing load on the machine skews one timing: they are timed again after
+    # the sweep and keep the faster (in the thirty-third session's run of the GGX triangle the
+    # defaults took 9.75 s in the sweep's first run, four runs of the same image 6.96-7.98 s).
     defaults = next(i for i, r in enumerate(run.rows) if r["knob"] == "defaults")
-    sg_time = run.rows[defaults]["time_s"]
+    again_s = _sgreflect_run(scene, {}, spp, settings.warm_renders)[2]
+    run.rows[defaults]["time_s"] = sg_time = min(run.rows[defaults]["time_s"], again_s)
 
     # The path tracer over spp (passes of PASS_SPP), then at sgreflect's time.
     path3, path2 = (mi.load_dict({"type": "path", "max_depth": d}) for d in (3, 2))
