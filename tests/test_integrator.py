@@ -778,9 +778,9 @@ def test_edge_pixels_take_each_surfaces_share_shading_only_what_no_centre_sees(t
     one pixel's slope where only one A centre is near), C's shaded. Only C's sub-samples are
     shaded besides the centres, at most 4 x 4 per pixel (with 8 x 8, C's two columns of
     sub-samples lie in one column of the 4 x 4 cells: 4 shaded per pixel row, the others copy
-    them), and background pixels next to background are no edges. With B tilted away (z = 10 x,
-    seen at a grazing angle: a pixel spans 10 footprints of it), B's sub-samples far from its
-    centres are shaded too."""
+    them), the background's centres are not shaded, and background pixels next to background are
+    no edges. With B tilted away (z = 10 x, seen at a grazing angle: a pixel spans 10 footprints
+    of it), B's sub-samples far from its centres are shaded too."""
     sensor = _strip_film()
     rays = {"shaded": 0, "surfaces": 0}
     U = mi.UInt32
@@ -813,7 +813,7 @@ def test_edge_pixels_take_each_surfaces_share_shading_only_what_no_centre_sees(t
     # C's column of cells; tilted, also B's sub-samples more than 1.5 footprints (0.375 px of x
     # at this slope) from both B centres around them: x = 2.875, 5.125, 5.875
     shaded_per_row = 4 if tilt == 0 else 4 + 3 * 4
-    assert rays["shaded"] == 32 + 4 * shaded_per_row
+    assert rays["shaded"] == 24 + 4 * shaded_per_row      # the 6 x 4 centres on a surface, not the background's
     # the centres, the sub-samples of edge pixels 1, 2, 5, 6 per row, and the centres of the cells shaded
     assert rays["surfaces"] == 32 + 4 * 4 * spp + 4 * shaded_per_row
 
