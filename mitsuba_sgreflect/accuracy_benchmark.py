@@ -212,8 +212,7 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
                    height=run.size[1], spp=spp, time_s=time_s, extra_s=max(extra_s, 0.0),
                    ref_spp=ref.spp, ref_noise_rel_mse=ref.noise_rel_mse,
                    ref_noise_ind_rel_l1=ref.noise_ind_rel_l1,
-                   **compare.metrics(img, ref.image, ind, ref.indirect))
-        row["rel_mse_vs_truth"] = compare.error_vs_truth(row["rel_mse"], ref.noise_rel_mse)
+                   **compare.metrics(img, ref.image, ind, ref.indirect, ref.noise_rel_mse))
         row["below_reference_noise"] = below_noise(row, ref)
         row.update({STAT_PREFIX + k: v for k, v in (stats or {}).items() if k.endswith("_s")})
         run.rows.append(row)

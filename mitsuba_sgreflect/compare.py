@@ -243,7 +243,8 @@ def measured_reference(scene_path, spp, cache_dir, params=None, passes=NOISE_PAS
     pass_spp = max(1, min(REF_PASS_SPP, spp // passes))
     noise_file = None
     if cache_dir is not None:
-        key = cache_key(scene_path, spp, 3, film_size(load_scene(scene_path, params)), params)[:20]
+        h, w = ref3.image.shape[:2]              # the film's size, as ``reference`` keyed it
+        key = cache_key(scene_path, spp, 3, (w, h), params)[:20]
         noise_file = Path(cache_dir) / f"{Path(scene_path).stem}_md3_spp{spp}_noise{passes}x{pass_spp}_{key}.json"
     if noise_file is not None and noise_file.is_file():
         noise = json.loads(noise_file.read_text())
@@ -355,10 +356,13 @@ class Comparison:
         return out_dir
 
 
-def metrics(img, ref, ind=None, ref_ind=None):
-    """Relative MSE and FLIP of the full image; relative L1 and energy ratio of the indirect part
-    where given (``ind`` against ``ref_ind``)."""
+def metrics(img, ref, ind=None, ref_ind=None, noise_rel_mse=None):
+    """Relative MSE and FLIP of the full image, and its relative MSE against the truth where the
+    reference's noise floor ``noise_rel_mse`` is given (``error_vs_truth``); relative L1 and
+    energy ratio of the indirect part where given (``ind`` against ``ref_ind``)."""
     m = dict(rel_mse=relative_mse(img, ref), flip=flip(img, ref))
+    if noise_rel_mse is not None:
+        m["rel_mse_vs_truth"] = error_vs_truth(m["rel_mse"], noise_rel_mse)
     if ind is not None:
         m.update(ind_rel_l1=relative_l1(ind, ref_ind), ind_energy=energy_ratio(ind, ref_ind))
     return m
@@ -463,13 +467,11 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
              time_s=ref.time_s),
         dict(method=own_name, spp=spp, time_s=warm_s,
              compile_s=max(first_s - warm_s if compile_s is None else compile_s, 0.0),
-             **metrics(own, ref.image, own_ind, ref.indirect)),
+             **metrics(own, ref.image, own_ind, ref.indirect, ref.noise_rel_mse)),
         dict(method="path md3, equal time", spp=eq_spp, time_s=eq.time_s,
-             **metrics(eq3, ref.image, eq_ind, ref.indirect)),
+             **metrics(eq3, ref.image, eq_ind, ref.indirect, ref.noise_rel_mse)),
     ]
     res.noise_rel_mse = ref.noise_rel_mse
-    for row in res.rows[1:]:
-        row["rel_mse_vs_truth"] = error_vs_truth(row["rel_mse"], ref.noise_rel_mse)
     res.notes.append(truth_note(res.rows[1], res.rows[2], ref.noise_rel_mse))
     if eq_spp > ref_spp / 4:
         res.notes.append(f"the equal-time path render ({eq_spp} spp) is not much less noisy than "

@@ -103,9 +103,9 @@ def _receivers(i, sid):
     """The pixels of indices i whose rays hit a surface (shape ids sid). A ray that hits nothing
     has no indirect light, and shading it anyway costs a receiver's time wherever it shares a
     SIMD packet with one: the packet's cut loop runs as long as its longest lane. On the GGX
-    triangle the pixels between cut points that selected their own cuts were 683 receivers
-    along the floor's far edge and the triangle's outline among 4434 of the sky; shading those 683 alone took 2.9 s instead
-    of 5.8 s (1 spp, 128 x 128, of a 12 s render on a slow day)."""
+    triangle the pixels between cut points that selected their own cuts were 683 receivers along
+    the floor's far edge and the triangle's outline among 4434 of the sky; shading those 683 alone
+    took 2.9 s instead of 5.8 s (1 spp, 128 x 128, of a 12 s render on a slow day)."""
     return i[sid[i] != 0xFFFFFFFF]
 
 
@@ -384,7 +384,7 @@ def _edge_samples(shade_fn, surface_fn, sensor, centres, edge, sharp, k, shared=
     held = weight > 0
     value[held] /= weight[held, None]
     held &= ~np.repeat(sharp[ey, ex], k * k)
-    lone = np.nonzero(~held & (s_sid != 0xFFFFFFFF))[0]
+    lone = _receivers(np.nonzero(~held)[0], s_sid)
     if len(lone):
         # in each cell of a c x c grid over the pixel (c: SHADED_PER_AXIS, SHARP_PER_AXIS in a
         # sharp pixel) the mean position of its lone sub-samples is shaded, and those on its
