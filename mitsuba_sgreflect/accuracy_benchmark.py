@@ -14,11 +14,15 @@ For every scene (``scenes/*.xml`` unless named):
   (``SWEEP``). Its direct pass gets the spp of ``compare.balanced_spp`` (the lowest time x
   error, from the defaults at the scene's own spp: the ``spp`` row), the same for every run of
   the scene, so that the knobs change only the indirect light.
-- **path** ``max_depth=3`` at 1, 4, 16, ... spp (passes of 256), up to ``path_max_spp`` or to
+- **path** ``max_depth=3`` at 1, 4, 16, ... spp (each in one render where
+  ``compare.pass_counts`` allows: a stratified sampler stratifies one render's samples), up to ``path_max_spp`` or to
   the first run slower than twice the slowest sgreflect run; and once at sgreflect's (defaults)
   time with ``compare.equal_time_render``.
 - **VPL** (``vpl_baseline``): instant radiosity over ``vpl_counts``, Mitsuba's ``direct`` at
   sgreflect's direct spp.
+
+Every method renders with the sampler ``sampler`` (``multijitter`` unless set; None: the scene's
+own) in place of the scene's, through ``compare.load_scene``; the reference keeps the scene's.
 
 Every run: the warm time ``time_s`` in seconds (the fastest of ``warm_renders`` renders after
 the first, more for runs under MIN_TIMING_S; the defaults' the faster of that and the same
@@ -76,7 +80,6 @@ from .integrator import PROPERTIES
 from .vpl_baseline import VPLBaseline
 
 SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
-PASS_SPP = compare.REF_PASS_SPP   # path tracer passes, as the reference's
 PATH_SEED = compare.EQUAL_TIME_SEED + 100_000   # sweep run j uses PATH_SEED + 10_000 j + pass
 GOAL = 10.0                  # both ratios on glossy-caustic scenes
 HTML_VPL_COUNT = 256         # the seminar's VPL count, shown on the page and in the report
@@ -114,8 +117,9 @@ QUICK_SWEEP = {"pieces": (1,), "cut_error": (0.2,), "light_visibility": ("vsm",)
 
 @dataclass(frozen=True)
 class Settings:
-    """How big a benchmark run is. ``resolution``: pixels per side (None: the scene's film);
-    ``sweep``: knob -> the values of ``SWEEP[knob]`` to run."""
+    """How a benchmark run is set up. ``resolution``: pixels per side (None: the scene's film);
+    ``sweep``: knob -> the values of ``SWEEP[knob]`` to run; ``sampler``: the methods' sampler
+    (``compare.load_scene``; None: the scene's)."""
     resolution: object
     ref_spp: int
     path_max_spp: int
@@ -124,6 +128,7 @@ class Settings:
     warm_renders: int
     noise_passes: int = compare.NOISE_PASSES
     balance: bool = True
+    sampler: object = compare.DEFAULT_SAMPLER
 
 
 FULL = Settings(resolution=None, ref_spp=65536, path_max_spp=16384,
@@ -198,7 +203,7 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
     scene_path = Path(scene_path)
     params = _size_params(scene_path, settings.resolution)
     ref = compare.measured_reference(scene_path, settings.ref_spp, cache_dir, params, settings.noise_passes, progress)
-    scene = compare.load_scene(scene_path, params)
+    scene = compare.load_scene(scene_path, params, settings.sampler)
     run = SceneRun(scene_path.stem, compare.film_size(scene), ref)
     configs = sweep_configs(settings.sweep)
     n_path = int(round(math.log(settings.path_max_spp, 4))) + 1
@@ -242,6 +247,7 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
         spp, run.direct_note = compare.balanced_spp(
             scene, mi.load_dict({"type": "sgreflect"}), spp, probe["time_s"],
             compare.relative_mse(ref.direct + probe_ind, ref.image), ref.image)
+        spp = compare.rendered_spp(scene, spp)
     if spp == probe["spp"]:              # the probe is the defaults run
         probe.update(knob="defaults", value="-")
         configs = configs[1:]
@@ -256,12 +262,12 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
     again_s = _sgreflect_run(scene, {}, spp, settings.warm_renders)[2]
     run.rows[defaults]["time_s"] = sg_time = min(run.rows[defaults]["time_s"], again_s)
 
-    # The path tracer over spp (passes of PASS_SPP), then at sgreflect's time.
+    # The path tracer over spp (in as few passes as compare.pass_counts allows), then at sgreflect's time.
     path3, path2 = (mi.load_dict({"type": "path", "max_depth": d}) for d in (3, 2))
     slowest = max(r["time_s"] for r in run.rows)
     for j in range(n_path):
         n = 4 ** j
-        counts = [min(n, PASS_SPP)] * max(1, n // PASS_SPP)
+        counts = compare.pass_counts(n, run.size[0] * run.size[1])
         seed = PATH_SEED + 10_000 * j
         first_s = compare.timed_render(scene, path3, spp=counts[0], seed=seed)[1]   # compile
         (img, _), time_s = _fastest(partial(compare.render_passes, scene, path3, counts, seed), 1)
@@ -271,9 +277,8 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
         if time_s > 2 * slowest and j >= 2:
             bar.total -= n_path - 1 - j
             break
-    eq = compare.equal_time_render(scene, path3, sg_time, pass_spp=PASS_SPP)
-    eq2, _ = compare.render_passes(scene, path2, [eq.spp // eq.passes] * eq.passes,
-                                   compare.EQUAL_TIME_SEED)
+    eq = compare.equal_time_render(scene, path3, sg_time)
+    eq2, _ = compare.render_passes(scene, path2, eq.counts, compare.EQUAL_TIME_SEED)
     record("path_equal_time", "target_s", round(sg_time, 4), {"max_depth": 3}, eq.spp,
            eq.time_s, 0.0, eq.image, eq.image - eq2)
     equal_time = len(run.rows) - 1
@@ -562,10 +567,13 @@ def _g(x, fmt=".3g"):
 def _settings_text(settings):
     res = "the scenes' own film" if settings.resolution is None else \
         f"{settings.resolution}x{settings.resolution}"
+    sampler = settings.sampler or "each scene's own"
     return (f"{res}; reference path md3/md2 at {settings.ref_spp} spp (noise from "
             f"{settings.noise_passes} passes); path md3 at 1, 4, 16, ... spp up to "
             f"{settings.path_max_spp}; VPL counts {', '.join(map(str, settings.vpl_counts))}; "
-            f"warm time = fastest of {settings.warm_renders} render(s) after the first")
+            f"warm time = fastest of {settings.warm_renders} render(s) after the first; "
+            f"sampler: {sampler} for every method, "
+            "the scene's own for the reference")
 
 
 def write_report(runs, settings, path, wall_s, command):
@@ -719,11 +727,12 @@ def write_results(runs, captions, settings, out_dir, wall_s, command):
 
 
 def bench(quick=False, scenes=None, out_dir=None, cache_dir=".cache/references", balance=True,
-          command="sgreflect bench", ref_spp=None):
+          command="sgreflect bench", ref_spp=None, sampler=compare.DEFAULT_SAMPLER):
     """``run`` in QUICK or FULL mode (output by default in out/bench_quick or out/bench), with
-    the mode's reference spp unless ``ref_spp`` is given, then print each scene's verdicts and
-    where the results are. Returns the ``BenchResult``."""
-    settings = replace(QUICK if quick else FULL, balance=balance)
+    the mode's reference spp unless ``ref_spp`` is given and ``sampler`` for the methods (None:
+    the scene's), then print each scene's verdicts and where the results are. Returns the
+    ``BenchResult``."""
+    settings = replace(QUICK if quick else FULL, balance=balance, sampler=sampler)
     if ref_spp is not None:
         settings = replace(settings, ref_spp=int(ref_spp))
     out_dir = out_dir or Path("out") / ("bench_quick" if quick else "bench")

@@ -1,13 +1,16 @@
 """Command line: ``sgreflect render | compare | demo | bench`` (also ``python -m mitsuba_sgreflect``).
 
   sgreflect render SCENE.xml -o out.exr [--spp N] [--variant V] [-D name=value ...]
-  sgreflect compare SCENE.xml [--ref-spp N] [--out DIR] [--cache DIR] [--variant V] [-D ...]
-  sgreflect demo [--quick] [--out DIR] [--cache DIR] [--variant V]
-  sgreflect bench [--quick] [--scenes NAME ...] [--ref-spp N] [--out DIR] [--cache DIR] [--variant V] [--no-balance]
+  sgreflect compare SCENE.xml [--ref-spp N] [--sampler S] [--out DIR] [--cache DIR] [--variant V] [-D ...]
+  sgreflect demo [--quick] [--sampler S] [--out DIR] [--cache DIR] [--variant V]
+  sgreflect bench [--quick] [--scenes NAME ...] [--ref-spp N] [--sampler S] [--out DIR] [--cache DIR]
+                  [--variant V] [--no-balance]
 
 ``-D name=value`` are XML substitutions (``<default name=...>``), e.g. ``-D resx=64``. The
 variant is the one importing the package chose (cuda_ad_rgb if it works, else llvm_ad_rgb)
-unless ``--variant`` names another; ``sgreflect`` is registered again for it.
+unless ``--variant`` names another; ``sgreflect`` is registered again for it. ``--sampler``
+(compare, demo, bench): the Mitsuba sampler that replaces the scene's for sgreflect and the path
+tracer (``compare.load_scene``), ``multijitter`` unless named; ``scene`` keeps the scene's own.
 """
 import argparse
 import sys
@@ -78,12 +81,18 @@ def cmd_render(args):
     print(f"[sgreflect] {seconds:.3f} s (compilation included); wrote {out} and {out.with_suffix('.png')}")
 
 
-def _run_compare(scene, ref_spp, out, cache, defines, variant, exposure, balance):
+def _sampler(name):
+    """--sampler's value as ``compare.load_scene`` takes it (None: the scene's own)."""
+    return None if name == "scene" else name
+
+
+def _run_compare(scene, ref_spp, out, cache, defines, variant, exposure, balance, sampler):
     from . import compare
     mi = _set_variant(variant)
     print(f"[sgreflect] comparing {scene} against Mitsuba path ({mi.variant()}, reference "
-          f"{ref_spp} spp, cache {cache})")
-    res = compare.compare(scene, ref_spp=ref_spp, params=defines, cache_dir=cache, balance=balance)
+          f"{ref_spp} spp, cache {cache}, sampler {sampler})")
+    res = compare.compare(scene, ref_spp=ref_spp, params=defines, cache_dir=cache, balance=balance,
+                          sampler=_sampler(sampler))
     print(res.table())
     res.save(out, exposure)
     print(f"[sgreflect] wrote {Path(out) / 'comparison.png'}, the EXRs and table.txt into {out}")
@@ -94,14 +103,14 @@ def cmd_compare(args):
     scene = _scene_file(args.scene)
     out = args.out or Path("out") / scene.stem
     _run_compare(scene, args.ref_spp, out, args.cache, _defines(args.define), args.variant,
-                 args.exposure, not args.no_balance)
+                 args.exposure, not args.no_balance, args.sampler)
 
 
 def cmd_demo(args):
     res, ref_spp = DEMO_SETTINGS[args.quick]
     out = args.out or Path("out") / ("demo_quick" if args.quick else "demo")
     _run_compare(_scene_file(DEMO_SCENE), ref_spp, out, args.cache,
-                 {"resx": res, "resy": res}, args.variant, 0.0, not args.no_balance)
+                 {"resx": res, "resy": res}, args.variant, 0.0, not args.no_balance, args.sampler)
 
 
 def cmd_bench(args):
@@ -110,9 +119,10 @@ def cmd_bench(args):
     print(f"[sgreflect] accuracy against time ({mi.variant()}, reference cache {args.cache})")
     command = " ".join(["sgreflect bench", *(["--quick"] if args.quick else []),
                         *(["--scenes", *args.scenes] if args.scenes else []),
-                        *(["--ref-spp", str(args.ref_spp)] if args.ref_spp is not None else [])])
+                        *(["--ref-spp", str(args.ref_spp)] if args.ref_spp is not None else []),
+                        "--sampler", args.sampler])
     accuracy_benchmark.bench(args.quick, args.scenes, args.out, args.cache, not args.no_balance,
-                             command, args.ref_spp)
+                             command, args.ref_spp, _sampler(args.sampler))
 
 
 def parser():
@@ -129,6 +139,15 @@ def parser():
         q.add_argument("--no-balance", action="store_true",
                        help="render sgreflect at the scene's spp instead of the direct-pass spp "
                             "at which its time x error is lowest (compare.balanced_spp)")
+        sampler_option(q)
+
+    def sampler_option(q):
+        from .compare import DEFAULT_SAMPLER, SAMPLERS
+        q.add_argument("--sampler", default=DEFAULT_SAMPLER, choices=("scene", *SAMPLERS),
+                       help="Mitsuba sampler for sgreflect and the path tracer in place of the "
+                            "scene's ('scene': keep it; the reference always does; default: "
+                            "%(default)s, which cut the path tracer's error 3-9x against "
+                            "'independent' on the shipped scenes)")
 
     r = sub.add_parser("render", help="render a scene with its own integrator")
     r.add_argument("scene")
@@ -170,6 +189,7 @@ def parser():
                    "else llvm_ad_rgb)")
     b.add_argument("--no-balance", action="store_true",
                    help="render sgreflect's direct pass at the scene's spp")
+    sampler_option(b)
     b.set_defaults(func=cmd_bench)
     return p
 

@@ -5,6 +5,14 @@ measured after ``dr.eval`` + ``dr.sync_thread``. The reference is Mitsuba's ``pa
 ``max_depth=3`` (direct + one bounce); its indirect part is ``path`` md3 − md2 rendered with the
 same seeds (so the two share their camera paths and the difference is non-negative).
 
+The compared methods render with a stratified sampler, ``multijitter`` by default, in place of
+the scene's (``load_scene``): on the shipped scenes it cut the path tracer's relative MSE at
+equal spp 3-9x against Mitsuba's default ``independent`` and the noise of sgreflect's direct
+pass 20-45x, so a comparison with ``independent`` understates the path tracer. A stratified
+sampler stratifies the samples of one render, so the path tracer renders all of its spp at once
+where it can (``pass_counts``). The cached reference keeps the scene's own sampler: its noise
+floor is measured with it.
+
 The reference's own noise adds its variance to every image's relative MSE against it (the
 image's error and the reference's noise are independent). Its **noise floor** is estimated from
 the variance of seeded passes (``measured_reference``), and the relative MSE **against the truth**
@@ -36,6 +44,10 @@ EQUAL_TIME_SEED = 2_000_000   # equal-time path render: independent of the refer
 REF_PASS_SPP = 256     # the reference's passes (``reference``) and its noise passes (``measured_reference``)
 NOISE_PASSES = 16      # passes the reference's noise floor is estimated from
 TRUTH_RESOLUTION = 0.1   # a rel MSE against the truth below this share of the noise floor: unresolved
+MAX_RENDER_SAMPLES = 2 ** 28   # samples (pixels x spp) per render call; more are split into passes
+SAMPLERS = ("independent", "stratified", "multijitter", "orthogonal", "ldsampler")
+DEFAULT_SAMPLER = "multijitter"
+EQUAL_TIME_TOLERANCE = 0.1   # an equal-time render further than this share off its target is redone
 
 
 # --- metrics ---------------------------------------------------------------------------------
@@ -86,17 +98,69 @@ def flip(img, ref):
 
 # --- scenes and timed renders ----------------------------------------------------------------
 
-def load_scene(scene_path, params=None):
+def load_scene(scene_path, params=None, sampler=None):
     """``mi.load_file`` with XML substitutions ``params`` ({name: value}, e.g. {'resx': 64}), on
     one thread: twice in two sessions of repeated loads Mitsuba 3.9's parallel loader failed with
     "failed to instantiate bsdf plugin of type roughconductor: basic_string::_M_create", and
     did not when run again (its loader's races under repeated loads: mitsuba3 issue #849, where
     ``parallel=False`` is the maintainers' workaround). The shipped scenes load in well under a
-    second either way."""
+    second either way.
+
+    ``sampler``: one of SAMPLERS to replace every sensor's sampler with (``with_sampler``), its
+    files found beside the scene file as ``mi.load_file`` finds them; None keeps the scene's."""
     scene_path = Path(scene_path)
     if not scene_path.is_file():
         raise FileNotFoundError(f"scene file not found: {scene_path}")
-    return mi.load_file(str(scene_path), parallel=False, **{k: str(v) for k, v in (params or {}).items()})
+    kwargs = {k: str(v) for k, v in (params or {}).items()}
+    if sampler is None:
+        return mi.load_file(str(scene_path), parallel=False, **kwargs)
+    text = with_sampler(scene_path.read_text(), sampler, scene_path)
+    resolver = mi.file_resolver()
+    saved = [resolver[i] for i in range(len(resolver))]
+    resolver.prepend(str(scene_path.resolve().parent))
+    try:
+        return mi.load_string(text, parallel=False, **kwargs)
+    finally:
+        resolver.clear()
+        for folder in saved:
+            resolver.append(folder)
+
+
+def with_sampler(xml_text, sampler, name="scene"):
+    """The scene XML ``xml_text`` with each ``<sensor>``'s sampler replaced by a ``sampler`` of
+    the same ``sample_count`` and ``seed`` (a sensor without a sampler gets one with Mitsuba's
+    default count). ``name``: the scene, for the error where a sensor cannot be reached (none in
+    the file itself, e.g. one in an ``<include>``)."""
+    if sampler not in SAMPLERS:
+        raise ValueError(f"unknown sampler '{sampler}'; choose one of {', '.join(SAMPLERS)}")
+    root = ET.fromstring(xml_text)
+    sensors = list(root.iter("sensor"))
+    if not sensors:
+        raise ValueError(f"{name}: no <sensor> in the scene file itself, so its sampler cannot be "
+                         f"replaced by '{sampler}' (keep the scene's own sampler instead)")
+    for sensor in sensors:
+        new = ET.Element("sampler", type=sampler)
+        old = sensor.find("sampler")
+        if old is None:
+            sensor.append(new)
+            continue
+        new.extend(c for c in old if c.get("name") in ("sample_count", "seed"))
+        sensor[list(sensor).index(old)] = new
+    return ET.tostring(root, encoding="unicode")
+
+
+def rendered_spp(scene, spp):
+    """The spp the scene's sampler renders when asked for ``spp`` (stratified samplers round it,
+    e.g. ``multijitter`` 2048 to 45 x 46 = 2070), found on a copy of it without its warning."""
+    logger = mi.logger()
+    level = logger.log_level()
+    logger.set_log_level(mi.LogLevel.Error)
+    try:
+        sampler = scene.sensors()[0].sampler().clone()
+        sampler.set_sample_count(int(spp))
+        return int(sampler.sample_count())
+    finally:
+        logger.set_log_level(level)
 
 
 def film_size(scene):
@@ -111,7 +175,7 @@ class Render:
     spp: int
     time_s: float
     cached: bool = False
-    passes: int = 1
+    counts: tuple = ()     # the spp of each pass, where it was rendered in passes
 
 
 def timed_render(scene, integrator=None, spp=0, seed=0):
@@ -135,6 +199,13 @@ def direct_pass(scene, properties, spp):
 def scene_spp(scene):
     """Samples per pixel of the scene's own sampler."""
     return int(scene.sensors()[0].sampler().sample_count())
+
+
+def pass_counts(spp, pixels):
+    """``spp`` split into the fewest passes of at most MAX_RENDER_SAMPLES samples over ``pixels``
+    (as equal as whole numbers allow): a stratified sampler stratifies the samples of one render."""
+    passes = -(-int(spp) // max(1, MAX_RENDER_SAMPLES // int(pixels)))
+    return [spp // passes + (1 if i < spp % passes else 0) for i in range(passes)]
 
 
 def render_passes(scene, integrator, counts, seed, desc=None):
@@ -293,23 +364,28 @@ def resolved(rel_mse, noise_rel_mse):
 
 # --- the comparison --------------------------------------------------------------------------
 
-def equal_time_render(scene, integrator, target_s, pass_spp=16):
-    """Render with ``integrator`` for about ``target_s`` seconds (warm): one pass of ``pass_spp``
-    (fewer when even that is too slow) is timed after compiling, then passes with seeds
-    EQUAL_TIME_SEED + i are rendered until their total time is nearest the target (by the clock,
-    not by the first pass's time: on the ring passes ran 19 % faster than the timed one) and
-    averaged. Returns the ``Render`` of those passes."""
-    for _ in range(2):
-        timed_render(scene, integrator, spp=pass_spp, seed=EQUAL_TIME_SEED)   # compile
-        pass_s = timed_render(scene, integrator, spp=pass_spp, seed=EQUAL_TIME_SEED)[1]
-        if pass_s <= 2 * target_s or pass_spp == 1:
+def equal_time_render(scene, integrator, target_s, probe_spp=16, tries=3):
+    """Render with ``integrator`` for about ``target_s`` seconds (warm), all its spp at once
+    where ``pass_counts`` allows (seeds EQUAL_TIME_SEED + i), so that a stratified sampler is at
+    its best. The spp comes from the time per spp of the render before: one of ``probe_spp``
+    after compiling, then one of a quarter of the target (fixed costs weigh on a small render),
+    then up to ``tries`` renders of the target until one is within EQUAL_TIME_TOLERANCE of it.
+    Returns the ``Render`` nearest the target, with its pass counts."""
+    pixels = int(np.prod(film_size(scene)))
+    timed_render(scene, integrator, spp=probe_spp, seed=EQUAL_TIME_SEED)   # compile
+    spp, seconds = probe_spp, timed_render(scene, integrator, spp=probe_spp, seed=EQUAL_TIME_SEED)[1]
+    best = None
+    for share in (0.25,) + (1.0,) * tries:
+        spp = rendered_spp(scene, max(1, round(share * target_s * spp / max(seconds, 1e-9))))
+        counts = pass_counts(spp, pixels)
+        img, seconds = render_passes(scene, integrator, counts, EQUAL_TIME_SEED)
+        if share < 1.0:
+            continue
+        if best is None or abs(seconds - target_s) < abs(best.time_s - target_s):
+            best = Render(img, spp, seconds, counts=tuple(counts))
+        if abs(seconds - target_s) <= EQUAL_TIME_TOLERANCE * target_s:
             break
-        pass_spp = max(1, int(pass_spp * target_s / pass_s))
-    acc, seconds, n = 0.0, 0.0, 0
-    while n == 0 or seconds + 0.5 * seconds / n < target_s:     # one more pass brings it nearer
-        img, s = timed_render(scene, integrator, spp=pass_spp, seed=EQUAL_TIME_SEED + n)
-        acc, seconds, n = acc + img.astype(np.float64), seconds + s, n + 1
-    return Render(np.asarray(acc / n, np.float32), pass_spp * n, seconds, passes=n)
+    return best
 
 
 @dataclass
@@ -322,6 +398,7 @@ class Comparison:
     rows: list = field(default_factory=list)   # reference, own integrator, equal-time path
     notes: list = field(default_factory=list)  # warnings printed under the table
     noise_rel_mse: float = None                # the reference's noise floor (``measured_reference``)
+    sampler: str = None                        # the compared renders' sampler (its class name)
 
     COLUMNS = (("method", "{}"), ("spp", "{:d}"), ("time_s", "{:.3f}"), ("compile_s", "{:.3f}"),
                ("rel_mse", "{:.3e}"), ("rel_mse_vs_truth", "{:.3e}"), ("flip", "{:.4f}"),
@@ -350,8 +427,8 @@ class Comparison:
             image_io.write_exr(out_dir / f"{name}.exr", img)
         (out_dir / "table.txt").write_text(self.table() + "\n")
         (out_dir / "metrics.json").write_text(json.dumps(
-            dict(scene=self.scene, resolution=list(self.resolution), ref_noise_rel_mse=self.noise_rel_mse,
-                 rows=self.rows), indent=1))
+            dict(scene=self.scene, resolution=list(self.resolution), sampler=self.sampler,
+                 ref_noise_rel_mse=self.noise_rel_mse, rows=self.rows), indent=1))
         comparison_figure(self, out_dir / "comparison.png", exposure)
         return out_dir
 
@@ -401,7 +478,8 @@ def balanced_spp(scene, integ, spp, probe_s, indirect_rel_mse, ref, max_factor=6
     return int(spp * factor), note
 
 
-def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True, balance=True):
+def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True, balance=True,
+            sampler=DEFAULT_SAMPLER):
     """Render ``scene_path`` with its own integrator and with Mitsuba's ``path`` and measure both.
 
     Steps: references ``path`` md3 and md2 at ``ref_spp`` and their noise floor (cached, see
@@ -415,9 +493,10 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
     direct light where the image holds it, so the indirect light alone would be another
     image); ``path`` md3 (and md2 with the same seeds, for its indirect part) for the warm
     sgreflect time (``equal_time_render``).
-    ``params`` are XML substitutions. Returns a ``Comparison``.
+    ``params`` are XML substitutions; ``sampler`` replaces the scene's sampler for both methods
+    (``load_scene``; None keeps it), not for the reference. Returns a ``Comparison``.
     """
-    scene = load_scene(scene_path, params)
+    scene = load_scene(scene_path, params, sampler)
     integ = scene.integrator()
     if integ is None:
         raise ValueError(f"{scene_path} has no <integrator>")
@@ -430,6 +509,9 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
     has_props = hasattr(integ, "properties")
     own_name = "sgreflect" if has_props else f"scene integrator ({integ.class_name()})"
     own_ind, notes = None, []
+    if sampler is not None:
+        notes.append(f"{own_name} and the path tracer render with Mitsuba's '{sampler}' sampler in place of "
+                     "the scene's own (the reference keeps the scene's)")
     _, first_s = timed_render(scene, spp=spp)                  # compile (and pre-render)
     compile_s = None
     if has_props:
@@ -442,6 +524,7 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
             spp, note = balanced_spp(scene, integ, spp, probe_s,
                                      relative_mse(ref.direct + indirect_part(probe, spp), ref.image), ref.image)
             notes.append(note)
+            spp = rendered_spp(scene, spp)
     own, warm_s = timed_render(scene, spp=spp)
     if has_props:
         own_ind = indirect_part(own, spp)
@@ -451,12 +534,11 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
     eq = equal_time_render(scene, path3, warm_s)
     eq3, eq_spp = eq.image, eq.spp
     steps.update()
-    eq2, _ = render_passes(scene, mi.load_dict({"type": "path", "max_depth": 2}),
-                           [eq_spp // eq.passes] * eq.passes, EQUAL_TIME_SEED)
+    eq2, _ = render_passes(scene, mi.load_dict({"type": "path", "max_depth": 2}), eq.counts, EQUAL_TIME_SEED)
     eq_ind = eq3 - eq2
 
     res = Comparison(str(scene_path), film_size(scene), "sgreflect" if has_props else "scene_integrator",
-                     notes=notes)
+                     notes=notes, sampler=scene.sensors()[0].sampler().class_name())
     res.images = {"reference": ref.image, "reference_md2": ref.direct,
                   "reference_indirect": ref.indirect, res.own: own,
                   "path_equal_time": eq3, "path_equal_time_indirect": eq_ind}

@@ -85,6 +85,59 @@ def test_scene_uses_sgreflect():
     assert integrator.properties()["type"] == "sgreflect"
 
 
+def test_scene_loads_with_another_sampler_of_its_sample_count():
+    resolver = [str(f) for f in mi.file_resolver()]
+    own = compare.load_scene(SCENE, {"resx": 8, "resy": 8})
+    scene = compare.load_scene(SCENE, {"resx": 8, "resy": 8}, "multijitter")
+    assert [str(f) for f in mi.file_resolver()] == resolver          # left as it was
+    sampler = scene.sensors()[0].sampler()
+    assert sampler.class_name() == "MultijitterSampler"
+    assert sampler.sample_count() == own.sensors()[0].sampler().sample_count() == 64
+    assert len(scene.shapes()) == len(own.shapes())                   # triangle.ply found beside it
+    assert compare.rendered_spp(scene, 2048) == 45 * 46 and compare.rendered_spp(own, 2048) == 2048
+
+
+def test_with_sampler_keeps_count_and_seed_only_and_names_what_it_cannot_do():
+    xml = ('<scene version="3.0.0"><sensor type="perspective"><sampler type="stratified">'
+           '<integer name="sample_count" value="16"/><integer name="seed" value="7"/>'
+           '<boolean name="jitter" value="false"/></sampler></sensor>'
+           '<sensor type="perspective"/></scene>')
+    out = compare.with_sampler(xml, "independent")
+    scene = mi.load_string(out)
+    first, second = (s.sampler() for s in scene.sensors())
+    assert first.class_name() == second.class_name() == "IndependentSampler"
+    assert first.sample_count() == 16 and "jitter" not in out and 'name="seed"' in out
+    with pytest.raises(ValueError, match="unknown sampler 'sobol'"):
+        compare.with_sampler(xml, "sobol")
+    with pytest.raises(ValueError, match="no <sensor>"):
+        compare.with_sampler('<scene version="3.0.0"><include filename="cam.xml"/></scene>', "multijitter")
+
+
+def test_the_path_tracer_under_multijitter_is_less_noisy():
+    # What --sampler is for: the path tracer stratified over each pixel's samples, all in one
+    # render, against a converged image (its own noise 2-7 % of the errors here). On the
+    # point-lit GGX triangle over a floor (4D paths) multijitter at 256 spp had 4.5x less error
+    # than independent; half of that fails.
+    scene_path = SCENE.parent / "seminar_triangle_glossy.xml"
+    params = {"resx": 16, "resy": 16}
+    path3 = mi.load_dict({"type": "path", "max_depth": 3})
+    converged = compare.reference(scene_path, 16384, 3, None, params, progress=False).image
+    err = {}
+    for sampler in ("independent", "multijitter"):
+        scene = compare.load_scene(scene_path, params, sampler)
+        err[sampler] = np.mean([compare.relative_mse(render(scene, path3, 256, seed=s), converged)
+                                for s in range(3)])
+    assert err["multijitter"] < err["independent"] / 2.25, err
+
+
+def test_pass_counts_are_the_fewest_that_fit():
+    for spp, pixels in ((1, 16), (4096, 128 * 128), (65536, 128 * 128), (16385, 128 * 128), (7, 2 ** 30)):
+        counts = compare.pass_counts(spp, pixels)
+        assert sum(counts) == spp and max(counts) - min(counts) <= 1
+        per = max(1, compare.MAX_RENDER_SAMPLES // pixels)
+        assert max(counts) <= per and len(counts) == -(-spp // per)
+
+
 def test_cli_render(tmp_path):
     out = tmp_path / "r.exr"
     assert cli.main(["render", str(SCENE), "-o", str(out), "--spp", "4", *TINY]) == 0
@@ -100,12 +153,13 @@ def test_cli_compare(tmp_path, capsys):
     assert cli.main(argv) == 0
     printed = capsys.readouterr().out
     assert "path md3, equal time" in printed and "against the truth" in printed
+    assert "'multijitter' sampler in place of the scene's own" in printed
     for name in ("comparison.png", "table.txt", "reference.exr", "reference_indirect.exr",
                  "sgreflect.exr", "sgreflect_indirect.exr", "path_equal_time.exr"):
         assert (out / name).is_file(), name
     metrics = json.loads((out / "metrics.json").read_text())
     floor = metrics["ref_noise_rel_mse"]
-    assert floor > 0
+    assert floor > 0 and metrics["sampler"] == "MultijitterSampler"
     for row in metrics["rows"][1:]:
         for k in ("time_s", "rel_mse", "rel_mse_vs_truth", "flip", "ind_rel_l1", "ind_energy"):
             assert np.isfinite(row[k]), (row["method"], k)
@@ -123,3 +177,6 @@ def test_cli_bad_input(tmp_path, capsys):
             cli.main([command, *(["scene.xml"] if command == "compare" else []), "--ref-spp", "0"])
         assert e.value.code != 0
         assert "positive integer" in capsys.readouterr().err
+        with pytest.raises(SystemExit) as e:
+            cli.main([command, *(["scene.xml"] if command == "compare" else []), "--sampler", "sobol"])
+        assert e.value.code != 0 and "invalid choice: 'sobol'" in capsys.readouterr().err
