@@ -267,12 +267,12 @@ def bench_scene(scene_path, settings, cache_dir, progress=True):
     slowest = max(r["time_s"] for r in run.rows)
     for j in range(n_path):
         n = 4 ** j
-        counts = compare.pass_counts(n, run.size[0] * run.size[1])
+        counts = compare.pass_counts(scene, n)
         seed = PATH_SEED + 10_000 * j
         first_s = compare.timed_render(scene, path3, spp=counts[0], seed=seed)[1]   # compile
         (img, _), time_s = _fastest(partial(compare.render_passes, scene, path3, counts, seed), 1)
         img2, _ = compare.render_passes(scene, path2, counts, seed)
-        record("path", "spp", n, {"max_depth": 3}, n, time_s, first_s - time_s / len(counts),
+        record("path", "spp", n, {"max_depth": 3}, sum(counts), time_s, first_s - time_s / len(counts),
                img, img - img2)
         if time_s > 2 * slowest and j >= 2:
             bar.total -= n_path - 1 - j

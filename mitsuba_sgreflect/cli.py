@@ -116,7 +116,8 @@ def cmd_demo(args):
 def cmd_bench(args):
     from . import accuracy_benchmark
     mi = _set_variant(args.variant)
-    print(f"[sgreflect] accuracy against time ({mi.variant()}, reference cache {args.cache})")
+    print(f"[sgreflect] accuracy against time ({mi.variant()}, reference cache {args.cache}, "
+          f"sampler {args.sampler})")
     command = " ".join(["sgreflect bench", *(["--quick"] if args.quick else []),
                         *(["--scenes", *args.scenes] if args.scenes else []),
                         *(["--ref-spp", str(args.ref_spp)] if args.ref_spp is not None else []),

@@ -201,11 +201,14 @@ def scene_spp(scene):
     return int(scene.sensors()[0].sampler().sample_count())
 
 
-def pass_counts(spp, pixels):
-    """``spp`` split into the fewest passes of at most MAX_RENDER_SAMPLES samples over ``pixels``
-    (as equal as whole numbers allow): a stratified sampler stratifies the samples of one render."""
-    passes = -(-int(spp) // max(1, MAX_RENDER_SAMPLES // int(pixels)))
-    return [spp // passes + (1 if i < spp % passes else 0) for i in range(passes)]
+def pass_counts(scene, spp):
+    """At least ``spp`` split into the fewest equal passes of at most MAX_RENDER_SAMPLES samples
+    over the scene's film, each a count its sampler renders as it is (``rendered_spp``): a
+    stratified sampler stratifies the samples of one render, and compiles a kernel per spp, so
+    that passes of one size share theirs."""
+    per = max(1, MAX_RENDER_SAMPLES // int(np.prod(film_size(scene))))
+    passes = -(-int(spp) // per)
+    return [rendered_spp(scene, -(-int(spp) // passes))] * passes
 
 
 def render_passes(scene, integrator, counts, seed, desc=None):
@@ -367,20 +370,19 @@ def resolved(rel_mse, noise_rel_mse):
 def equal_time_render(scene, integrator, target_s, probe_spp=16, tries=3):
     """Render with ``integrator`` for about ``target_s`` seconds (warm), all its spp at once
     where ``pass_counts`` allows (seeds EQUAL_TIME_SEED + i), so that a stratified sampler is at
-    its best. The spp comes from the time per spp of the render before: one of ``probe_spp``
-    after compiling, then one of a quarter of the target (fixed costs weigh on a small render),
-    then up to ``tries`` renders of the target until one is within EQUAL_TIME_TOLERANCE of it.
-    Returns the ``Render`` nearest the target, with its pass counts."""
-    pixels = int(np.prod(film_size(scene)))
+    its best. The spp comes from the time per spp of the timed render before, the first from
+    one of ``probe_spp``; each spp is rendered once untimed first (a stratified sampler
+    compiles a kernel per spp: ``multijitter``'s took 0.6-0.9 s on a 32x32 film), and up to
+    ``tries`` until one is within EQUAL_TIME_TOLERANCE of the target. Returns the ``Render``
+    nearest the target, with its pass counts."""
     timed_render(scene, integrator, spp=probe_spp, seed=EQUAL_TIME_SEED)   # compile
     spp, seconds = probe_spp, timed_render(scene, integrator, spp=probe_spp, seed=EQUAL_TIME_SEED)[1]
     best = None
-    for share in (0.25,) + (1.0,) * tries:
-        spp = rendered_spp(scene, max(1, round(share * target_s * spp / max(seconds, 1e-9))))
-        counts = pass_counts(spp, pixels)
+    for _ in range(tries):
+        counts = pass_counts(scene, max(1, round(target_s * spp / max(seconds, 1e-9))))
+        timed_render(scene, integrator, spp=counts[0], seed=EQUAL_TIME_SEED)     # compile
         img, seconds = render_passes(scene, integrator, counts, EQUAL_TIME_SEED)
-        if share < 1.0:
-            continue
+        spp = sum(counts)
         if best is None or abs(seconds - target_s) < abs(best.time_s - target_s):
             best = Render(img, spp, seconds, counts=tuple(counts))
         if abs(seconds - target_s) <= EQUAL_TIME_TOLERANCE * target_s:
@@ -488,10 +490,11 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
     scene's integrator at its spp (compile); when it is sgreflect (has ``properties()``) and
     with ``balance``, once more (its indirect part: the image minus its direct pass, the same
     seeded Monte Carlo) to choose the direct pass's spp from ``balanced_spp`` instead of the
-    scene's (its note goes under the table); the scene's integrator at that spp (warm timing;
-    its indirect part, as before, for the indirect metrics: the cut's threshold counts the
-    direct light where the image holds it, so the indirect light alone would be another
-    image); ``path`` md3 (and md2 with the same seeds, for its indirect part) for the warm
+    scene's (its note goes under the table); sgreflect's direct pass alone at that spp (which
+    also compiles the kernel a stratified sampler has per spp), then the scene's integrator at
+    that spp (warm timing; its indirect part, as before, for the indirect metrics: the cut's
+    threshold counts the direct light where the image holds it, so the indirect light alone
+    would be another image); ``path`` md3 (and md2 with the same seeds, for its indirect part) for the warm
     sgreflect time (``equal_time_render``).
     ``params`` are XML substitutions; ``sampler`` replaces the scene's sampler for both methods
     (``load_scene``; None keeps it), not for the reference. Returns a ``Comparison``.
@@ -513,21 +516,22 @@ def compare(scene_path, ref_spp=1024, params=None, cache_dir=None, progress=True
         notes.append(f"{own_name} and the path tracer render with Mitsuba's '{sampler}' sampler in place of "
                      "the scene's own (the reference keeps the scene's)")
     _, first_s = timed_render(scene, spp=spp)                  # compile (and pre-render)
-    compile_s = None
+    compile_s, own_direct = None, None
     if has_props:
-        def indirect_part(img, n):
-            """The indirect light in sgreflect's image `img` (n spp, seed 0)."""
-            return img - direct_pass(scene, integ.properties(), n)
         if balance:
             probe, probe_s = timed_render(scene, spp=spp)      # the indirect pass and a direct pass at spp
             compile_s = first_s - probe_s
-            spp, note = balanced_spp(scene, integ, spp, probe_s,
-                                     relative_mse(ref.direct + indirect_part(probe, spp), ref.image), ref.image)
+            probe_ind = probe - direct_pass(scene, integ.properties(), spp)
+            balanced, note = balanced_spp(scene, integ, spp, probe_s,
+                                          relative_mse(ref.direct + probe_ind, ref.image), ref.image)
             notes.append(note)
-            spp = rendered_spp(scene, spp)
+            spp = rendered_spp(scene, balanced)
+        # sgreflect's direct pass alone, for its indirect part below; before the timed render,
+        # it compiles the kernel that a stratified sampler has for each spp
+        own_direct = direct_pass(scene, integ.properties(), spp)
     own, warm_s = timed_render(scene, spp=spp)
     if has_props:
-        own_ind = indirect_part(own, spp)
+        own_ind = own - own_direct
     steps.update()
 
     path3 = mi.load_dict({"type": "path", "max_depth": 3})

@@ -130,12 +130,18 @@ def test_the_path_tracer_under_multijitter_is_less_noisy():
     assert err["multijitter"] < err["independent"] / 2.25, err
 
 
-def test_pass_counts_are_the_fewest_that_fit():
-    for spp, pixels in ((1, 16), (4096, 128 * 128), (65536, 128 * 128), (16385, 128 * 128), (7, 2 ** 30)):
-        counts = compare.pass_counts(spp, pixels)
-        assert sum(counts) == spp and max(counts) - min(counts) <= 1
-        per = max(1, compare.MAX_RENDER_SAMPLES // pixels)
-        assert max(counts) <= per and len(counts) == -(-spp // per)
+def test_pass_counts_are_the_fewest_equal_passes_that_fit(monkeypatch):
+    scenes = {name: compare.load_scene(SCENE, {"resx": 16, "resy": 16}, name)
+              for name in ("independent", "multijitter")}
+    monkeypatch.setattr(compare, "MAX_RENDER_SAMPLES", 256 * 1000)        # 1000 spp per pass at 16x16
+    for name, scene in scenes.items():
+        for spp in (1, 999, 1000, 1001, 4096):
+            counts = compare.pass_counts(scene, spp)
+            assert len(counts) == -(-spp // 1000) and len(set(counts)) == 1, (name, spp, counts)
+            assert counts[0] == compare.rendered_spp(scene, counts[0])     # no rounding left to do
+            assert spp <= sum(counts) and counts[0] <= 1000 + (0 if name == "independent" else 40)
+    assert compare.pass_counts(scenes["independent"], 1001) == [501, 501]
+    assert compare.pass_counts(scenes["multijitter"], 1001) == [23 * 22] * 2   # 501 rounded up
 
 
 def test_cli_render(tmp_path):
