@@ -145,6 +145,16 @@ STAT_PREFIX = "pre_"         # + a key of integ.data.stats ending in _s (pre-ren
 
 # --- the runs ----------------------------------------------------------------------------------
 
+def with_knobs(settings, knobs):
+    """``settings`` sweeping only the knobs named in ``knobs`` (its values of them; SWEEP's where
+    the mode leaves a knob out); none: the defaults alone, with the path tracer and the VPL
+    baseline, which is what the ratios need."""
+    unknown = sorted(set(knobs) - set(SWEEP))
+    if unknown:
+        raise ValueError(f"unknown knob(s) {', '.join(unknown)}; the sweep has {', '.join(SWEEP)}")
+    return replace(settings, sweep={k: settings.sweep.get(k, SWEEP[k].values) for k in knobs})
+
+
 def sweep_configs(sweep):
     """[(knob, value, properties)]: the defaults first, then each knob's values, every distinct
     configuration once; ``properties`` are those that differ from the integrator's defaults."""
@@ -727,12 +737,14 @@ def write_results(runs, captions, settings, out_dir, wall_s, command):
 
 
 def bench(quick=False, scenes=None, out_dir=None, cache_dir=".cache/references", balance=True,
-          command="sgreflect bench", ref_spp=None, sampler=compare.DEFAULT_SAMPLER):
+          command="sgreflect bench", ref_spp=None, sampler=compare.DEFAULT_SAMPLER, knobs=None):
     """``run`` in QUICK or FULL mode (output by default in out/bench_quick or out/bench), with
-    the mode's reference spp unless ``ref_spp`` is given and ``sampler`` for the methods (None:
-    the scene's), then print each scene's verdicts and where the results are. Returns the
-    ``BenchResult``."""
+    the mode's reference spp unless ``ref_spp`` is given, ``sampler`` for the methods (None:
+    the scene's) and the mode's sweep cut down to ``knobs`` where given (``with_knobs``), then
+    print each scene's verdicts and where the results are. Returns the ``BenchResult``."""
     settings = replace(QUICK if quick else FULL, balance=balance, sampler=sampler)
+    if knobs is not None:
+        settings = with_knobs(settings, knobs)
     if ref_spp is not None:
         settings = replace(settings, ref_spp=int(ref_spp))
     out_dir = out_dir or Path("out") / ("bench_quick" if quick else "bench")

@@ -3,8 +3,8 @@
   sgreflect render SCENE.xml -o out.exr [--spp N] [--variant V] [-D name=value ...]
   sgreflect compare SCENE.xml [--ref-spp N] [--sampler S] [--out DIR] [--cache DIR] [--variant V] [-D ...]
   sgreflect demo [--quick] [--sampler S] [--out DIR] [--cache DIR] [--variant V]
-  sgreflect bench [--quick] [--scenes NAME ...] [--ref-spp N] [--sampler S] [--out DIR] [--cache DIR]
-                  [--variant V] [--no-balance]
+  sgreflect bench [--quick] [--scenes NAME ...] [--ref-spp N] [--sampler S] [--knobs [KNOB ...]]
+                  [--out DIR] [--cache DIR] [--variant V] [--no-balance]
 
 ``-D name=value`` are XML substitutions (``<default name=...>``), e.g. ``-D resx=64``. The
 variant is the one importing the package chose (cuda_ad_rgb if it works, else llvm_ad_rgb)
@@ -121,9 +121,10 @@ def cmd_bench(args):
     command = " ".join(["sgreflect bench", *(["--quick"] if args.quick else []),
                         *(["--scenes", *args.scenes] if args.scenes else []),
                         *(["--ref-spp", str(args.ref_spp)] if args.ref_spp is not None else []),
-                        "--sampler", args.sampler])
+                        "--sampler", args.sampler,
+                        *(["--knobs", *args.knobs] if args.knobs is not None else [])])
     accuracy_benchmark.bench(args.quick, args.scenes, args.out, args.cache, not args.no_balance,
-                             command, args.ref_spp, _sampler(args.sampler))
+                             command, args.ref_spp, _sampler(args.sampler), args.knobs)
 
 
 def parser():
@@ -147,7 +148,7 @@ def parser():
         q.add_argument("--sampler", default=DEFAULT_SAMPLER, choices=("scene", *SAMPLERS),
                        help="Mitsuba sampler for sgreflect and the path tracer in place of the "
                             "scene's ('scene': keep it; the reference always does; default: "
-                            "%(default)s, which cut the path tracer's error 3-9x against "
+                            "%(default)s, which cut the path tracer's error 3-10x against "
                             "'independent' on the shipped scenes)")
 
     r = sub.add_parser("render", help="render a scene with its own integrator")
@@ -190,6 +191,9 @@ def parser():
                    "else llvm_ad_rgb)")
     b.add_argument("--no-balance", action="store_true",
                    help="render sgreflect's direct pass at the scene's spp")
+    b.add_argument("--knobs", nargs="*", metavar="KNOB",
+                   help="sweep only these of sgreflect's knobs (accuracy_benchmark.SWEEP); with "
+                        "none, the defaults alone (the ratios need no more)")
     sampler_option(b)
     b.set_defaults(func=cmd_bench)
     return p

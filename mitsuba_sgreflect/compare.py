@@ -7,8 +7,8 @@ same seeds (so the two share their camera paths and the difference is non-negati
 
 The compared methods render with a stratified sampler, ``multijitter`` by default, in place of
 the scene's (``load_scene``): on the shipped scenes it cut the path tracer's relative MSE at
-equal spp 3-9x against Mitsuba's default ``independent`` and the noise of sgreflect's direct
-pass 20-45x, so a comparison with ``independent`` understates the path tracer. A stratified
+equal spp 3-10x against Mitsuba's default ``independent`` and the noise of sgreflect's direct
+pass 20-50x, so a comparison with ``independent`` understates the path tracer. A stratified
 sampler stratifies the samples of one render, so the path tracer renders all of its spp at once
 where it can (``pass_counts``). The cached reference keeps the scene's own sampler: its noise
 floor is measured with it.

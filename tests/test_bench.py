@@ -111,6 +111,17 @@ def test_sweep_configs_are_distinct_and_start_with_defaults():
         mi.load_dict({"type": "sgreflect", **props})             # every value is accepted
 
 
+def test_knobs_cut_the_sweep_down():
+    assert ab.with_knobs(ab.FULL, []).sweep == {}
+    assert ab.sweep_configs(ab.with_knobs(ab.FULL, []).sweep) == [("defaults", "-", {})]
+    quick = ab.with_knobs(ab.QUICK, ["cut_error", "max_cut"])
+    assert quick.sweep == {"cut_error": ab.QUICK.sweep["cut_error"], "max_cut": ab.SWEEP["max_cut"].values}
+    with pytest.raises(ValueError, match="unknown knob.*bogus"):
+        ab.with_knobs(ab.FULL, ["pieces", "bogus"])
+    assert cli.parser().parse_args(["bench", "--knobs"]).knobs == []
+    assert cli.parser().parse_args(["bench"]).knobs is None
+
+
 def test_cli_bench_is_wired():
     args = cli.parser().parse_args(["bench", "--quick", "--scenes", "glossy_ring", "--out", "x"])
     assert args.func is cli.cmd_bench and args.quick and args.scenes == ["glossy_ring"]
