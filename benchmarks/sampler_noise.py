@@ -36,10 +36,10 @@ def main():
     path3 = mi.load_dict({"type": "path", "max_depth": 3})
     for scene_path in args.scenes:
         ref = compare.measured_reference(scene_path, args.ref_spp, args.cache, progress=False)
-        if not hasattr(compare.load_scene(scene_path).integrator(), "properties"):
-            raise SystemExit(f"{scene_path}: its integrator is not sgreflect")
         for sampler in args.samplers.split(","):
             scene = compare.load_scene(scene_path, None, sampler)
+            if not hasattr(scene.integrator(), "properties"):
+                raise SystemExit(f"{scene_path}: its integrator is not sgreflect")
             spp = compare.rendered_spp(scene, args.spp)
             compare.timed_render(scene, path3, spp=spp)                  # compile
             img, path_s = compare.timed_render(scene, path3, spp=spp, seed=1)

@@ -116,7 +116,7 @@ def load_scene(scene_path, params=None, sampler=None):
         return mi.load_file(str(scene_path), parallel=False, **kwargs)
     text = with_sampler(scene_path.read_text(), sampler, scene_path)
     resolver = mi.file_resolver()
-    saved = [resolver[i] for i in range(len(resolver))]
+    saved = list(resolver)
     resolver.prepend(str(scene_path.resolve().parent))
     try:
         return mi.load_string(text, parallel=False, **kwargs)
